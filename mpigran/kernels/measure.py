@@ -1,0 +1,145 @@
+"""Per-grain and per-pair quantities behind the measurements of SPEC §3 (reduced
+globally and exactly by the caller)."""
+import numpy as np
+from numba import njit
+
+from .layout import X, Y, VX, VY, W, R, M, II, PS, WY, WOFF, P_KN, P_KS, P_L, P_WALLR
+
+
+@njit(cache=True, inline="always")
+def _seam(dx, L):
+    if dx > 0.5 * L:
+        return dx - L
+    if dx < -0.5 * L:
+        return dx + L
+    return dx
+
+
+@njit(cache=True)
+def contacts(G, ids, n_own, pa, pb, P, wi, wk, WP, wgx, wside, Wst, prm):
+    """Contacts (delta > 0) of owned grains.
+
+    Returns per owned grain its number of free and of wall contacts; the contacting free
+    pairs as (id_a, id_b, weight) with weight 1 when both grains are owned here and 1/2
+    when one is a ghost (its owner counts the other half); and the elastic energy of each
+    contact times its weight, for an exact global sum."""
+    L = prm[P_L]
+    kn = prm[P_KN]
+    ks = prm[P_KS]
+    rw = prm[P_WALLR]
+    nfree = np.zeros(n_own, np.int64)
+    nwall = np.zeros(n_own, np.int64)
+    npair = pa.size
+    ea = np.empty(npair, np.int64)
+    eb = np.empty(npair, np.int64)
+    ew = np.empty(npair)
+    energy = np.empty(npair + wi.size)
+    ne = 0
+    for k in range(npair):
+        a = pa[k]
+        b = pb[k]
+        dx = _seam(G[X, a] - G[X, b], L)
+        dy = G[Y, a] - G[Y, b]
+        rs = G[R, a] + G[R, b]
+        d2 = dx * dx + dy * dy
+        if d2 >= rs * rs:
+            continue
+        delta = rs - np.sqrt(d2)
+        wgt = 1.0
+        if a < n_own:
+            nfree[a] += 1
+        else:
+            wgt = 0.5
+        if b < n_own:
+            nfree[b] += 1
+        else:
+            wgt = 0.5
+        s = P[PS, k]
+        ea[ne] = ids[a]
+        eb[ne] = ids[b]
+        ew[ne] = wgt
+        energy[ne] = wgt * (0.5 * kn * delta * delta + 0.5 * ks * s * s)
+        ne += 1
+    nen = ne
+    for k in range(wi.size):
+        i = wi[k]
+        j = wk[k]
+        side = wside[j]
+        dx = G[X, i] - (wgx[j] + Wst[side, WOFF])
+        dx -= L * np.rint(dx / L)
+        dy = G[Y, i] - Wst[side, WY]
+        rs = G[R, i] + rw
+        d2 = dx * dx + dy * dy
+        if d2 >= rs * rs:
+            continue
+        delta = rs - np.sqrt(d2)
+        nwall[i] += 1
+        s = WP[PS, k]
+        energy[nen] = 0.5 * kn * delta * delta + 0.5 * ks * s * s
+        nen += 1
+    return nfree, nwall, ea[:ne].copy(), eb[:ne].copy(), ew[:ne].copy(), energy[:nen].copy()
+
+
+@njit(cache=True)
+def kinetic(G, n_own):
+    e = np.empty(n_own)
+    for i in range(n_own):
+        m = G[M, i]
+        w = G[W, i]
+        iner = 1.0 / G[II, i] if G[II, i] > 0.0 else 0.0
+        e[i] = 0.5 * m * (G[VX, i] ** 2 + G[VY, i] ** 2) + 0.5 * iner * w * w
+    return e
+
+
+@njit(cache=True)
+def non_rattler_coordination(gid, nwall, ea, eb):
+    """Z without rattlers: grains with fewer than 3 contacts (wall contacts included) are
+    removed, and their contacts with them, until none is left; then the mean contact
+    number of the remaining interior grains (no wall contact). ``gid`` sorted."""
+    n = gid.size
+    ia = np.searchsorted(gid, ea)
+    ib = np.searchsorted(gid, eb)
+    deg = nwall.copy()
+    for e in range(ea.size):
+        deg[ia[e]] += 1
+        deg[ib[e]] += 1
+    # adjacency in CSR
+    off = np.zeros(n + 1, np.int64)
+    for e in range(ea.size):
+        off[ia[e] + 1] += 1
+        off[ib[e] + 1] += 1
+    for i in range(n):
+        off[i + 1] += off[i]
+    fill = off[:-1].copy()
+    adj = np.empty(off[n], np.int64)
+    for e in range(ea.size):
+        adj[fill[ia[e]]] = ib[e]
+        fill[ia[e]] += 1
+        adj[fill[ib[e]]] = ia[e]
+        fill[ib[e]] += 1
+    alive = np.ones(n, np.bool_)
+    stack = np.empty(n, np.int64)
+    top = 0
+    for i in range(n):
+        if deg[i] < 3:
+            alive[i] = False
+            stack[top] = i
+            top += 1
+    while top > 0:
+        top -= 1
+        i = stack[top]
+        for e in range(off[i], off[i + 1]):
+            j = adj[e]
+            if alive[j]:
+                deg[j] -= 1
+                if deg[j] < 3:
+                    alive[j] = False
+                    stack[top] = j
+                    top += 1
+    tot = 0
+    cnt = 0
+    for i in range(n):
+        if alive[i] and nwall[i] == 0:
+            tot += deg[i]
+            cnt += 1
+    return tot, cnt
