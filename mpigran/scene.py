@@ -302,13 +302,14 @@ def _parse_value(raw: str) -> Any:
 
 
 def _apply_override(doc: dict, item: Any) -> None:
+    shown = _toml_str(item) if isinstance(item, str) else _show(item)
     if not isinstance(item, str) or "=" not in item:
-        raise SceneError(f"--set {_show(item)}: expected dotted.key=value")
+        raise SceneError(f"--set {shown}: expected dotted.key=value")
     key, _, raw = item.partition("=")
     key = key.strip()
     parts = key.split(".")
     if not key or any(not p.strip() for p in parts):
-        raise SceneError(f"--set {_show(item)}: expected dotted.key=value")
+        raise SceneError(f"--set {shown}: expected dotted.key=value")
     parts = [p.strip() for p in parts]
     value = _parse_value(raw.strip())
 

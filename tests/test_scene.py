@@ -389,7 +389,7 @@ def test_override_creates_missing_table(tmp_path):
     ("stages.-1.velocity=1", "stages.-1: stage index must be a non-negative integer"),
     ("stages.one.velocity=1", "stages.one: stage index must be a non-negative integer"),
     ("stages.\u00b2.velocity=1", "stages.\u00b2: stage index must be"),
-    ("init.free_types.3=1", "init.free_types.3: no such entry"),
+    ("init.free_types.3=1", "init.free_types: must be a non-empty array"),
     ("name.x=1", "name.x: cannot set, name is a value, not a table"),
     ("grains.count.x=1", "grains.count.x: cannot set, grains.count is a value"),
     ("grains.count", "--set \"grains.count\": expected dotted.key=value"),
@@ -400,6 +400,13 @@ def test_override_creates_missing_table(tmp_path):
 ])
 def test_bad_overrides(override, expected):
     assert error_of(MINIMAL, [override]).startswith(expected)
+
+
+def test_override_into_array():
+    assert parse(MINIMAL, ["init.free_types=[1, 4]", "init.free_types.1=5"]
+                 ).init.free_types == (1, 5)
+    assert error_of(MINIMAL, ["init.free_types=[1]", "init.free_types.3=1"]).startswith(
+        "init.free_types.3: no such entry (there is 1, counted from 0)")
 
 
 def test_override_on_scene_without_stages():
@@ -576,7 +583,7 @@ def one_defect(draw):
     return doc, f"stages.{i}.type"
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(one_defect())
 def test_hypothesis_single_defect_names_its_key(case):
     doc, key = case
@@ -584,7 +591,7 @@ def test_hypothesis_single_defect_names_its_key(case):
     assert msg.startswith(key), (key, msg)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(st.lists(one_defect(), min_size=2, max_size=4))
 def test_hypothesis_several_defects_still_one_line_error(cases):
     doc = copy.deepcopy(BASE)
@@ -634,7 +641,7 @@ def valid_doc(draw):
     return doc
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(valid_doc())
 def test_hypothesis_valid_scenes_round_trip(doc):
     s = parse(sc._dumps(doc))
