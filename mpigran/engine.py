@@ -14,10 +14,9 @@ import numpy as np
 from .kernels import layout as K
 from .kernels.exact import ACC_LEN
 from .kernels.loop import advance as _advance, local_forces, set_wall_forces, REBUILD
-from .kernels.integrate import gather_kick
-from .kernels.neighbors import (find_pairs, gather_lists, find_wall_pairs, spatial_order,
-                                search_cell_size, nonzero_history, history_table,
-                                lookup_history)
+from .kernels.integrate import close_step
+from .kernels.neighbors import (find_pairs, find_wall_pairs, owned_order, nonzero_history,
+                                history_table, lookup_history)
 
 
 class SimulationError(RuntimeError):
@@ -52,13 +51,21 @@ DENSE_SAFETY = 0.3
 
 
 class Engine:
+    """The state of a run on one rank and the means to advance it.
+
+    ``rmax`` is the largest grain radius of the whole system (a global quantity: it
+    sets the cell grid whose order every rank shares)."""
+
     def __init__(self, grains, walls, length, kn, ks, gamma, mu, dt, skin,
-                 clamp_attraction=False, history=None, domain=None):
+                 clamp_attraction=False, history=None, domain=None, rmax=None,
+                 y_origin=0.0, from_refs=False):
         self.grains = grains
         self.walls = walls
         self.L = float(length)
         self.skin = float(skin)
         self.domain = domain
+        if rmax is None:
+            rmax = float(grains.col(K.R).max()) if grains.n_own else 0.5
         prm = np.zeros(K.NPARAM)
         prm[K.P_KN], prm[K.P_KS], prm[K.P_GAMMA], prm[K.P_MU] = kn, ks, gamma, mu
         prm[K.P_CLAMP] = 1.0 if clamp_attraction else 0.0
@@ -66,6 +73,8 @@ class Engine:
         prm[K.P_L] = self.L
         prm[K.P_SKIN] = skin
         prm[K.P_WALLR] = walls.radius
+        prm[K.P_CELL] = 2.0 * rmax + skin
+        prm[K.P_Y0] = y_origin
         self.prm = prm
         # a frictionless scene carries no spin and no history
         self.frictional = bool(mu > 0.0 and ks > 0.0)
@@ -75,11 +84,12 @@ class Engine:
         self._lim2 = (0.5 * skin) ** 2
         empty = np.zeros(0, np.int64)
         self.pa = self.pb = self.wi = self.wk = empty
-        self.P = np.zeros((K.NP, 0))
-        self.WP = np.zeros((K.NP, 0))
+        self.S = np.zeros(0)
+        self.WS = np.zeros(0)
+        self.F = np.zeros((grains.ids.size, K.NF))
         if history is None:
             history = (np.zeros(0, np.int64), np.zeros(0))
-        self.rebuild(history)
+        self.rebuild(history, from_refs=from_refs)
         self.prime()
 
     # ---- parameters the protocols change -------------------------------------------
@@ -97,25 +107,22 @@ class Engine:
     # ---- neighbour lists -----------------------------------------------------------
     def history(self):
         """(canonical pair key, s) of every contact with a shear displacement (walls
-        included), the form in which history survives rebuilds and migration."""
+        included): the form in which history survives rebuilds and migration."""
         g = self.grains
-        return nonzero_history(g.ids, self.pa, self.pb, self.P, self.wi, self.wk, self.WP,
+        return nonzero_history(g.ids, self.pa, self.pb, self.S, self.wi, self.wk, self.WS,
                                self.walls.ids)
 
     def history_rows(self):
-        """One row per (owned grain, partner) copy: (owner id, partner id, s)."""
+        """One row per (owned grain, partner) copy: (owner id, partner id, s), sorted."""
         g = self.grains
         n = g.n_own
-        s = self.P[K.PS]
-        nz = s != 0.0
-        ia, ib, sv = g.ids[self.pa[nz]], g.ids[self.pb[nz]], s[nz]
-        own_a = self.pa[nz] < n
-        own_b = self.pb[nz] < n
-        ws = self.WP[K.PS]
-        wnz = ws != 0.0
-        hi = np.concatenate([ia[own_a], ib[own_b], g.ids[self.wi[wnz]]])
-        hj = np.concatenate([ib[own_a], ia[own_b], self.walls.ids[self.wk[wnz]]])
-        hs = np.concatenate([sv[own_a], sv[own_b], ws[wnz]])
+        nz = self.S != 0.0
+        pa, pb, sv = self.pa[nz], self.pb[nz], self.S[nz]
+        own_a, own_b = pa < n, pb < n
+        wnz = self.WS != 0.0
+        hi = np.concatenate([g.ids[pa[own_a]], g.ids[pb[own_b]], g.ids[self.wi[wnz]]])
+        hj = np.concatenate([g.ids[pb[own_a]], g.ids[pa[own_b]], self.walls.ids[self.wk[wnz]]])
+        hs = np.concatenate([sv[own_a], sv[own_b], self.WS[wnz]])
         order = np.lexsort((hj, hi))
         return hi[order], hj[order], hs[order]
 
@@ -124,45 +131,49 @@ class Engine:
             return 0.0, self.L, True
         return self.domain.cell_range()
 
-    def rebuild(self, history=None):
+    def rebuild(self, history=None, from_refs=False):
+        """New neighbour lists from the current positions, or, with ``from_refs``, from
+        the reference positions of the last build (a restart rebuilds exactly the list
+        the interrupted run had)."""
         if history is None:
             history = self.history()
-        g = self.grains
-        xo, width, periodic = self._strip_geometry()
-        cs = search_cell_size(g.G, g.n_own, self.skin)
-        perm = spatial_order(g.G, g.n_own, self.L, xo, width, periodic, cs)
-        g.permute_owned(perm)
+        g, w = self.grains, self.walls
+        if not from_refs:
+            n = g.n_own
+            g.C[:n, K.XREF] = g.G[:n, K.X]
+            g.C[:n, K.YREF] = g.G[:n, K.Y]
+            w.state[:, K.WYREF] = w.state[:, K.WY]
+            w.state[:, K.WOFFREF] = w.state[:, K.WOFF]
+        if self.domain is not None:
+            self.domain.migrate(self)
+        g.permute_owned(owned_order(g.C, g.ids, g.n_own, self.prm))
         if self.domain is not None:
             self.domain.borders(self)
-        self.pa, self.pb = find_pairs(g.G, g.ids, g.n_own, g.n_tot, self.L, self.skin,
+        if self.F.shape[0] < g.ids.size:
+            self.F = np.zeros((g.ids.size, K.NF))
+        xo, width, periodic = self._strip_geometry()
+        self.pa, self.pb = find_pairs(g.G, g.C, g.ids, g.n_own, g.n_tot, self.prm, self.skin,
                                       xo, width, periodic)
-        self.coff, self.cpair, self.csign = gather_lists(g.ids, g.n_own, self.pa, self.pb)
-        w = self.walls
-        self.wi, self.wk, self.woff = find_wall_pairs(g.G, g.n_own, w.gx, w.start, w.ids,
-                                                      w.state, self.L, w.radius, self.skin)
-        self.P = np.zeros((K.NP, self.pa.size))
-        self.WP = np.zeros((K.NP, self.wi.size))
+        self.wi, self.wk = find_wall_pairs(g.G, g.C, g.n_own, w.gx, w.start, w.ids, w.state,
+                                           self.L, w.radius, self.skin)
+        self.S = np.zeros(self.pa.size)
+        self.WS = np.zeros(self.wi.size)
         keys, s = history
         if self.frictional and keys.size:
             tk, ts = history_table(keys, s)
-            f1 = lookup_history(g.ids[self.pa], g.ids[self.pb], tk, ts, self.P[K.PS])
-            f2 = lookup_history(g.ids[self.wi], w.ids[self.wk], tk, ts, self.WP[K.PS])
+            f1 = lookup_history(g.ids[self.pa], g.ids[self.pb], tk, ts, self.S)
+            f2 = lookup_history(g.ids[self.wi], w.ids[self.wk], tk, ts, self.WS)
             if self.domain is None and f1 + f2 != keys.size:
                 raise SimulationError(
                     f"step {self.step}: {keys.size - f1 - f2} contact histories lost at a "
-                    "neighbour-list rebuild (a grain moved farther than the skin)")
-        G = g.G
-        G[K.XREF, :g.n_tot] = G[K.X, :g.n_tot]
-        G[K.YREF, :g.n_tot] = G[K.Y, :g.n_tot]
-        w.state[:, K.WYREF] = w.state[:, K.WY]
-        w.state[:, K.WOFFREF] = w.state[:, K.WOFF]
+                    "neighbour-list rebuild (a grain moved farther than skin/2)")
         self.rebuilds += 1
 
     # ---- stepping ------------------------------------------------------------------
-    def _forces(self):
+    def forces(self):
         g, w = self.grains, self.walls
-        local_forces(g.G, self.pa, self.pb, self.P, self.WP, self.wi, self.wk, w.gx,
-                     w.side, w.state, self.prm, self.frictional, self.accs)
+        local_forces(g.G, self.F, g.n_tot, self.pa, self.pb, self.S, self.wi, self.wk,
+                     self.WS, w.gx, w.side, w.state, self.prm, self.frictional, self.accs)
         if self.domain is None:
             set_wall_forces(w.state, self.accs)
         else:
@@ -170,10 +181,9 @@ class Engine:
 
     def prime(self):
         """Forces and torques for the current positions, without moving anything."""
-        self._forces()
+        self.forces()
         g = self.grains
-        gather_kick(g.G, g.n_own, self.coff, self.cpair, self.csign, self.woff, self.P,
-                    self.WP, self.prm, self.frictional, False, False)
+        close_step(g.G, self.F, g.C, g.n_own, self.prm, self.frictional, False, False)
 
     def advance(self, nsteps):
         """Advance ``nsteps`` whole steps; afterwards velocities and forces are those of
@@ -184,10 +194,10 @@ class Engine:
         remaining = int(nsteps)
         phase = 0
         while remaining > 0:
-            done, status = _advance(g.G, g.n_own, self.pa, self.pb, self.P, self.coff,
-                                    self.cpair, self.csign, self.WP, self.wi, self.wk,
-                                    self.woff, w.gx, w.side, w.state, self.prm,
-                                    self.frictional, self.accs, remaining, phase, self._lim2)
+            done, status = _advance(g.G, self.F, g.C, g.n_own, self.pa, self.pb, self.S,
+                                    self.wi, self.wk, self.WS, w.gx, w.side, w.state,
+                                    self.prm, self.frictional, self.accs, remaining, phase,
+                                    self._lim2)
             remaining -= done
             self.step += done
             if status == REBUILD:

@@ -1,8 +1,8 @@
-"""Structure-of-arrays grain store and the construction of initial states.
+"""The grain store and the construction of initial states.
 
-The store is one (NG, capacity) float array ``G`` (rows named in ``kernels.layout``) and
-an int64 id array; owned grains come first, then ghosts. Packing for migration and
-checkpoints is a column selection.
+The store is two row-per-grain float arrays, ``G`` (the fields a pair reads) and ``C``
+(the rest), columns named in ``kernels.layout``, and an int64 id array; owned grains
+come first, then ghosts. Packing for migration and checkpoints is a row selection.
 """
 from dataclasses import dataclass
 
@@ -13,7 +13,8 @@ from .kernels import layout as L_
 
 @dataclass
 class Grains:
-    G: np.ndarray      # (NG, capacity)
+    G: np.ndarray      # (capacity, NG)
+    C: np.ndarray      # (capacity, NC)
     ids: np.ndarray    # (capacity,)
     n_own: int
     n_ghost: int = 0
@@ -26,32 +27,41 @@ class Grains:
         if n <= self.ids.size:
             return
         cap = max(n, int(1.5 * self.ids.size) + 16)
-        G = np.zeros((L_.NG, cap))
-        G[:, :self.ids.size] = self.G
+        old = self.ids.size
+        G = np.zeros((cap, L_.NG))
+        G[:old] = self.G
+        C = np.zeros((cap, L_.NC))
+        C[:old] = self.C
         ids = np.zeros(cap, np.int64)
-        ids[:self.ids.size] = self.ids
-        self.G, self.ids = G, ids
+        ids[:old] = self.ids
+        self.G, self.C, self.ids = G, C, ids
 
-    def owned(self, row):
-        return self.G[row, :self.n_own]
+    def col(self, c):
+        """An owned-grain column of G (positions, velocities, radii...)."""
+        return self.G[:self.n_own, c]
+
+    def ccol(self, c):
+        return self.C[:self.n_own, c]
 
     def permute_owned(self, perm):
         n = self.n_own
-        self.G[:, :n] = self.G[:, perm]
+        self.G[:n] = self.G[perm]
+        self.C[:n] = self.C[perm]
         self.ids[:n] = self.ids[perm]
 
 
 def make_grains(ids, x, y, vx, vy, omega, radius, mass):
     n = ids.size
-    G = np.zeros((L_.NG, n))
-    G[L_.X], G[L_.Y], G[L_.VX], G[L_.VY], G[L_.W] = x, y, vx, vy, omega
-    G[L_.R] = radius
-    G[L_.M] = mass
-    G[L_.IM] = 1.0 / mass
+    G = np.zeros((n, L_.NG))
+    C = np.zeros((n, L_.NC))
+    G[:, L_.X], G[:, L_.Y], G[:, L_.VX], G[:, L_.VY], G[:, L_.W] = x, y, vx, vy, omega
+    G[:, L_.R] = radius
+    G[:, L_.IM] = 1.0 / mass
     # disk: I = m R^2 / 2
-    G[L_.II] = 2.0 / (mass * radius ** 2)
-    G[L_.XREF], G[L_.YREF] = x, y
-    return Grains(G, ids.astype(np.int64).copy(), n)
+    G[:, L_.II] = 2.0 / (mass * radius ** 2)
+    C[:, L_.M] = mass
+    C[:, L_.XREF], C[:, L_.YREF] = x, y
+    return Grains(G, C, ids.astype(np.int64).copy(), n)
 
 
 def draw_radii(n, mean, std, rmin, rmax, rng):

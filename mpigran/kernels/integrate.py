@@ -2,154 +2,119 @@
 half-step velocities, as LAMMPS does).
 
 The closing half kick of step n and the opening half kick of step n+1 use the same
-force, so the grain loop fuses them (two separate additions, so the bits are those of
-the unfused scheme) together with the drift, the wrap into [0, l) and the
-neighbour-list displacement check. The force on a grain is the sum of its pair forces in
-partner-id order (the CSR built with the neighbour list), then its wall contacts in wall
-id order: the order never depends on the memory layout or the rank count.
+force, so one pass over the grains does both (as two separate additions, so the bits are
+those of the unfused scheme) together with the drift, the wrap into [0, l) on the very
+step a grain leaves it, and the displacement check for the neighbour list.
 """
-import numpy as np
 from numba import njit
 
-from .layout import (X, Y, VX, VY, W, FX, FY, TQ, R, M, IM, II, XREF, YREF, A_VISC,
-                     A_DAMP, A_FRIC, A_OPEN, PFX, PFY, PFT, PDAMP, PLOSS, P_DT, P_L, P_VISC, WY, WVX, WVY, WOFF, WMASS, WMODE,
-                     WNSTRESS, WFX, WFY, WYREF, WOFFREF, WWORK, FREE_X, CFBC)
+from .layout import (X, Y, VX, VY, W, R, IM, II, FX, FY, TQ, FDAMP, FFRIC, FOPEN, M, XREF,
+                     YREF, A_DAMP, A_FRIC, A_OPEN, A_VISC, P_DT, P_L, P_VISC,
+                     WY, WVX, WVY, WOFF, WMASS, WMODE, WNSTRESS, WFX, WFY, WYREF, WOFFREF,
+                     WWORK, FREE_X, CFBC)
 
 
-@njit(cache=True)
-def gather_kick(G, n_own, coff, cpair, csign, woff, P, WP, prm, frictional, fused, kick=True):
-    """Sum pair forces onto grains, close the step with a half kick; if ``fused`` also
-    open the next step (half kick + drift + wrap). Returns the largest squared
-    displacement since the last neighbour-list build (0 if not fused). With
-    ``kick=False`` it only stores forces and torques (the start of a run)."""
+@njit(cache=True, error_model="numpy", inline="always")
+def _drift(G, C, i, vx, vy, dt, L):
+    x = G[i, X] + dt * vx
+    y = G[i, Y] + dt * vy
+    if x < 0.0:
+        x += L
+    if x >= L:
+        x -= L
+    G[i, X] = x
+    G[i, Y] = y
+    # displacement since the last build, by minimum image across the seam
+    ddx = x - C[i, XREF]
+    if ddx > 0.5 * L:
+        ddx -= L
+    elif ddx < -0.5 * L:
+        ddx += L
+    ddy = y - C[i, YREF]
+    return ddx * ddx + ddy * ddy
+
+
+@njit(cache=True, error_model="numpy")
+def close_step(G, F, C, n_own, prm, frictional, fused, kick):
+    """Turn the accumulated contact forces into totals (contacts, then the background
+    viscous force), book this step's dissipation, close the step with a half kick and, if
+    ``fused``, open the next (half kick, drift, wrap). Returns the largest squared
+    displacement since the last build (0 unless fused). ``kick=False`` only forms the
+    totals (the start of a run)."""
     h = 0.5 * prm[P_DT]
     dt = prm[P_DT]
     L = prm[P_L]
     c = prm[P_VISC]
     dmax = 0.0
     for i in range(n_own):
-        fx = 0.0
-        fy = 0.0
-        ft = 0.0
-        tq = 0.0
-        w = 0.0
-        damp = 0.0
-        fric = 0.0
-        opn = 0.0
-        for e in range(coff[i], coff[i + 1]):
-            k = cpair[e]
-            sg = csign[e]
-            fx += sg * P[PFX, k]
-            fy += sg * P[PFY, k]
-            damp += P[PDAMP, k]
-            if frictional:
-                ft += P[PFT, k]
-                sl = P[PLOSS, k]
-                if sl > 0.0:
-                    fric += sl
-                elif sl < 0.0:
-                    opn -= sl
-        # a free pair's loss is shared by its two grains, a wall contact's is the grain's
-        damp = 0.5 * damp
-        fric = 0.5 * fric
-        opn = 0.5 * opn
-        for k in range(woff[i], woff[i + 1]):
-            fx += WP[PFX, k]
-            fy += WP[PFY, k]
-            damp += WP[PDAMP, k]
-            if frictional:
-                ft += WP[PFT, k]
-                sl = WP[PLOSS, k]
-                if sl > 0.0:
-                    fric += sl
-                elif sl < 0.0:
-                    opn -= sl
-        vx = G[VX, i]
-        vy = G[VY, i]
+        vx = G[i, VX]
+        vy = G[i, VY]
+        fx = F[i, FX]
+        fy = F[i, FY]
         if c != 0.0:
-            cm = c * G[M, i]
+            cm = c * C[i, M]
             fx -= cm * vx
             fy -= cm * vy
-        G[FX, i] = fx
-        G[FY, i] = fy
+            if kick:
+                C[i, A_VISC] += cm * (vx * vx + vy * vy) * dt
+        F[i, FX] = fx
+        F[i, FY] = fy
+        tq = 0.0
+        w = 0.0
+        ii = 0.0
         if frictional:
-            tq = -G[R, i] * ft
-            G[TQ, i] = tq
+            tq = -G[i, R] * F[i, TQ]
+            F[i, TQ] = tq
         if not kick:
             continue
-        G[A_DAMP, i] += damp
+        C[i, A_DAMP] += F[i, FDAMP]
         if frictional:
-            G[A_FRIC, i] += fric
-            G[A_OPEN, i] += opn
-        if c != 0.0:
-            G[A_VISC, i] += c * G[M, i] * (vx * vx + vy * vy) * dt
-        im = G[IM, i]
+            C[i, A_FRIC] += F[i, FFRIC]
+            C[i, A_OPEN] += F[i, FOPEN]
+        im = G[i, IM]
         vx = vx + h * fx * im
         vy = vy + h * fy * im
         if frictional:
-            w = G[W, i] + h * tq * G[II, i]
+            ii = G[i, II]
+            w = G[i, W] + h * tq * ii
         if fused:
             vx = vx + h * fx * im
             vy = vy + h * fy * im
-            x = G[X, i] + dt * vx
-            y = G[Y, i] + dt * vy
-            if x < 0.0:
-                x += L
-                G[XREF, i] += L
-            if x >= L:
-                x -= L
-                G[XREF, i] -= L
-            G[X, i] = x
-            G[Y, i] = y
-            if frictional:
-                w = w + h * tq * G[II, i]
-            ddx = x - G[XREF, i]
-            ddy = y - G[YREF, i]
-            d2 = ddx * ddx + ddy * ddy
+            d2 = _drift(G, C, i, vx, vy, dt, L)
             if d2 > dmax:
                 dmax = d2
-        G[VX, i] = vx
-        G[VY, i] = vy
+            if frictional:
+                w = w + h * tq * ii
+        G[i, VX] = vx
+        G[i, VY] = vy
         if frictional:
-            G[W, i] = w
+            G[i, W] = w
     return dmax
 
 
-@njit(cache=True)
-def kick_drift(G, n_own, prm, frictional):
-    """Open a step from stored forces: half kick, drift, wrap. Returns the largest squared
-    displacement since the last neighbour-list build."""
+@njit(cache=True, error_model="numpy")
+def open_step(G, F, C, n_own, prm, frictional):
+    """Open a step from the stored totals: half kick, drift, wrap. Returns the largest
+    squared displacement since the last build."""
     h = 0.5 * prm[P_DT]
     dt = prm[P_DT]
     L = prm[P_L]
     dmax = 0.0
     for i in range(n_own):
-        im = G[IM, i]
-        vx = G[VX, i] + h * G[FX, i] * im
-        vy = G[VY, i] + h * G[FY, i] * im
-        x = G[X, i] + dt * vx
-        y = G[Y, i] + dt * vy
-        if x < 0.0:
-            x += L
-            G[XREF, i] += L
-        if x >= L:
-            x -= L
-            G[XREF, i] -= L
-        G[X, i] = x
-        G[Y, i] = y
-        G[VX, i] = vx
-        G[VY, i] = vy
+        im = G[i, IM]
+        vx = G[i, VX] + h * F[i, FX] * im
+        vy = G[i, VY] + h * F[i, FY] * im
+        G[i, VX] = vx
+        G[i, VY] = vy
         if frictional:
-            G[W, i] = G[W, i] + h * G[TQ, i] * G[II, i]
-        ddx = x - G[XREF, i]
-        ddy = y - G[YREF, i]
-        d2 = ddx * ddx + ddy * ddy
+            G[i, W] = G[i, W] + h * F[i, TQ] * G[i, II]
+        d2 = _drift(G, C, i, vx, vy, dt, L)
         if d2 > dmax:
             dmax = d2
     return dmax
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _wall_accel(Wst, side, L):
     """Acceleration (x, y) of a wall from the force of the grains on it."""
     mode = Wst[side, WMODE]
@@ -162,10 +127,10 @@ def _wall_accel(Wst, side, L):
     return 0.0, 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def walls_open(Wst, prm):
     """Half kick and drift of both walls; returns the larger squared wall displacement
-    since the last neighbour-list build."""
+    since the last build."""
     h = 0.5 * prm[P_DT]
     dt = prm[P_DT]
     L = prm[P_L]
@@ -187,7 +152,7 @@ def walls_open(Wst, prm):
     return dmax
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def walls_close(Wst, prm):
     """Closing half kick of both walls, once WFX, WFY hold the new force of the grains."""
     h = 0.5 * prm[P_DT]

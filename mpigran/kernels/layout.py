@@ -1,29 +1,31 @@
-"""Row indices of the structure-of-arrays stores shared by all kernels.
+"""Column indices of the grain stores shared by all kernels.
 
-Grain store ``G`` is a (NG, capacity) float64 array, one row per field, so that a
-row is a contiguous per-grain array and a permutation or a migration moves every
-field with one fancy index. Pair store ``P`` is (NP, capacity) likewise. Module-level
-integers are compile-time constants to numba.
+Grains live in three row-per-grain float64 arrays of eight columns (64 bytes, one cache
+line per grain): ``G`` the fields a pair reads for both its grains, ``F`` what a pair
+adds to both its grains (force, the sum of tangential forces, this step's dissipation),
+``C`` the rest. The pair loop visits grains in neighbour order, not memory order, so
+one line per grain beats one row per field. A permutation or a migration moves a grain
+with one fancy index. Module-level integers are compile-time constants to numba.
 """
 
-# grain fields
-X, Y, VX, VY, W, FX, FY, TQ, R, M, IM, II, XREF, YREF = range(14)
-# per-grain energy-audit accumulators (they travel with the grain)
-A_DAMP, A_FRIC, A_OPEN, A_VISC = range(14, 18)
-NG = 18
-AUDIT_ROWS = (A_DAMP, A_FRIC, A_OPEN, A_VISC)
+# G: read by the pair loop
+X, Y, VX, VY, W, R, IM, II = range(8)
+NG = 8
+# F: accumulated by the pair loop each step. FT is the sum of the tangential forces
+# (the torque is -R FT); FDAMP, FFRIC, FOPEN this step's dashpot loss, slip loss and the
+# spring energy dropped by contacts that opened, half of each pair's to each grain.
+# After the closing half kick FX, FY, TQ hold the total force and torque.
+FX, FY, TQ, FDAMP, FFRIC, FOPEN = range(6)
+NF = 8
+# C: mass, position at the last neighbour-list build, and the cumulative energy audit
+# (it travels with the grain)
+M, XREF, YREF, A_DAMP, A_FRIC, A_OPEN, A_VISC = range(7)
+NC = 8
+AUDIT_COLS = (A_DAMP, A_FRIC, A_OPEN, A_VISC)
 
-# pair fields: shear history s, the force of the pair on its canonical first grain, the
-# tangential force (torque = -R F_t on both grains), and this step's dissipation of the
-# pair: dashpot loss, and PLOSS > 0 slip loss or PLOSS < 0 minus the spring energy dropped
-# as the contact opened (never both in one step). The grain loop adds them to per-grain
-# accumulators in partner-id order, so the audit is rank-count invariant too.
-PS, PFX, PFY, PFT, PDAMP, PLOSS = range(6)
-NP = 6
-
-# wall state vector: one row per wall (0 bottom, 1 top)
-# WFX, WFY: force of the grains on the wall (globally, exactly summed); WYREF, WOFFREF:
-# position at the last neighbour-list build; WWORK: work of this wall on the grains
+# wall state vector: one row per wall (0 bottom, 1 top). WFX, WFY: force of the grains
+# on the wall (globally, exactly summed); WYREF, WOFFREF: position at the last
+# neighbour-list build; WWORK: work of this wall on the grains
 WY, WVX, WVY, WOFF, WMASS, WMODE, WNSTRESS, WFX, WFY, WYREF, WOFFREF, WWORK = range(12)
 NW = 12
 # wall motion modes
@@ -31,5 +33,5 @@ HELD, PRESCRIBED, FREE_X, CFBC = 0, 1, 2, 3
 
 # parameter vector
 (P_KN, P_KS, P_GAMMA, P_MU, P_CLAMP, P_DT, P_L, P_SKIN, P_VISC, P_WALLR,
- P_WSPACE, P_NWALL) = range(12)
+ P_CELL, P_Y0) = range(12)
 NPARAM = 12

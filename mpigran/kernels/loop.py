@@ -6,23 +6,25 @@ the global wall-force reduction in between (``domain.py``); the arithmetic is th
 from numba import njit
 
 from .layout import WFX, WFY
-from .contact import pair_forces_frictional, pair_forces_frictionless, wall_forces
+from .contact import clear_forces, pair_forces_frictional, pair_forces_frictionless, wall_forces
 from .exact import acc_clear, acc_value
-from .integrate import gather_kick, kick_drift, walls_open, walls_close
+from .integrate import close_step, open_step, walls_open, walls_close
 
 DONE, REBUILD = 0, 1
 
 
 @njit(cache=True)
-def local_forces(G, pa, pb, P, WP, wi, wk, wgx, wside, Wst, prm, frictional, accs):
-    """Pair and wall-contact forces; leaves the partials of the wall totals in ``accs``."""
+def local_forces(G, F, n_tot, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs):
+    """Pair and wall-contact forces of this rank; leaves the partials of the wall totals
+    in ``accs``."""
+    clear_forces(F, n_tot)
     if frictional:
-        pair_forces_frictional(G, pa, pb, P, pa.size, prm)
+        pair_forces_frictional(G, F, pa, pb, S, prm)
     else:
-        pair_forces_frictionless(G, pa, pb, P, pa.size, prm)
+        pair_forces_frictionless(G, F, pa, pb, prm)
     for a in range(accs.shape[0]):
         acc_clear(accs[a])
-    wall_forces(G, wi, wk, WP, wi.size, wgx, wside, Wst, prm, frictional, accs)
+    wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs)
 
 
 @njit(cache=True)
@@ -33,29 +35,30 @@ def set_wall_forces(Wst, accs):
 
 
 @njit(cache=True)
-def advance(G, n_own, pa, pb, P, coff, cpair, csign, WP, wi, wk, woff, wgx, wside, Wst,
-            prm, frictional, accs, nsteps, phase, lim2):
+def advance(G, F, C, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs,
+            nsteps, phase, lim2):
     """Advance ``nsteps`` whole steps from a synchronised state (phase 0) or from a state
     drifted and rebuilt but awaiting its forces (phase 1). Stops early, drifted, when a
-    grain or a wall has moved more than the skin/2 (``lim2`` its square) since the last
+    grain or a wall has moved more than skin/2 (``lim2`` its square) since the last
     build. Returns (steps completed, DONE or REBUILD)."""
     done = 0
     if nsteps <= 0:
         return 0, DONE
     if phase == 0:
-        d = kick_drift(G, n_own, prm, frictional)
+        d = open_step(G, F, C, n_own, prm, frictional)
         dw = walls_open(Wst, prm)
         if d > lim2 or dw > lim2:
             return 0, REBUILD
     while True:
-        local_forces(G, pa, pb, P, WP, wi, wk, wgx, wside, Wst, prm, frictional, accs)
+        local_forces(G, F, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictional,
+                     accs)
         set_wall_forces(Wst, accs)
         done += 1
         if done == nsteps:
-            gather_kick(G, n_own, coff, cpair, csign, woff, P, WP, prm, frictional, False)
+            close_step(G, F, C, n_own, prm, frictional, False, True)
             walls_close(Wst, prm)
             return done, DONE
-        d = gather_kick(G, n_own, coff, cpair, csign, woff, P, WP, prm, frictional, True)
+        d = close_step(G, F, C, n_own, prm, frictional, True, True)
         walls_close(Wst, prm)
         dw = walls_open(Wst, prm)
         if d > lim2 or dw > lim2:

@@ -3,7 +3,7 @@ globally and exactly by the caller)."""
 import numpy as np
 from numba import njit
 
-from .layout import X, Y, VX, VY, W, R, M, II, PS, WY, WOFF, P_KN, P_KS, P_L, P_WALLR
+from .layout import X, Y, VX, VY, W, R, M, II, WY, WOFF, P_KN, P_KS, P_L, P_WALLR
 
 
 @njit(cache=True, inline="always")
@@ -16,7 +16,7 @@ def _seam(dx, L):
 
 
 @njit(cache=True)
-def contacts(G, ids, n_own, pa, pb, P, wi, wk, WP, wgx, wside, Wst, prm):
+def contacts(G, ids, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm):
     """Contacts (delta > 0) of owned grains.
 
     Returns per owned grain its number of free and of wall contacts; the contacting free
@@ -38,9 +38,9 @@ def contacts(G, ids, n_own, pa, pb, P, wi, wk, WP, wgx, wside, Wst, prm):
     for k in range(npair):
         a = pa[k]
         b = pb[k]
-        dx = _seam(G[X, a] - G[X, b], L)
-        dy = G[Y, a] - G[Y, b]
-        rs = G[R, a] + G[R, b]
+        dx = _seam(G[a, X] - G[b, X], L)
+        dy = G[a, Y] - G[b, Y]
+        rs = G[a, R] + G[b, R]
         d2 = dx * dx + dy * dy
         if d2 >= rs * rs:
             continue
@@ -54,7 +54,7 @@ def contacts(G, ids, n_own, pa, pb, P, wi, wk, WP, wgx, wside, Wst, prm):
             nfree[b] += 1
         else:
             wgt = 0.5
-        s = P[PS, k]
+        s = S[k]
         ea[ne] = ids[a]
         eb[ne] = ids[b]
         ew[ne] = wgt
@@ -65,29 +65,29 @@ def contacts(G, ids, n_own, pa, pb, P, wi, wk, WP, wgx, wside, Wst, prm):
         i = wi[k]
         j = wk[k]
         side = wside[j]
-        dx = G[X, i] - (wgx[j] + Wst[side, WOFF])
+        dx = G[i, X] - (wgx[j] + Wst[side, WOFF])
         dx -= L * np.rint(dx / L)
-        dy = G[Y, i] - Wst[side, WY]
-        rs = G[R, i] + rw
+        dy = G[i, Y] - Wst[side, WY]
+        rs = G[i, R] + rw
         d2 = dx * dx + dy * dy
         if d2 >= rs * rs:
             continue
         delta = rs - np.sqrt(d2)
         nwall[i] += 1
-        s = WP[PS, k]
+        s = WS[k]
         energy[nen] = 0.5 * kn * delta * delta + 0.5 * ks * s * s
         nen += 1
     return nfree, nwall, ea[:ne].copy(), eb[:ne].copy(), ew[:ne].copy(), energy[:nen].copy()
 
 
 @njit(cache=True)
-def kinetic(G, n_own):
+def kinetic(G, C, n_own):
     e = np.empty(n_own)
     for i in range(n_own):
-        m = G[M, i]
-        w = G[W, i]
-        iner = 1.0 / G[II, i] if G[II, i] > 0.0 else 0.0
-        e[i] = 0.5 * m * (G[VX, i] ** 2 + G[VY, i] ** 2) + 0.5 * iner * w * w
+        m = C[i, M]
+        w = G[i, W]
+        iner = 1.0 / G[i, II]
+        e[i] = 0.5 * m * (G[i, VX] ** 2 + G[i, VY] ** 2) + 0.5 * iner * w * w
     return e
 
 
