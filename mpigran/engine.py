@@ -15,6 +15,7 @@ from .kernels import layout as K
 from .kernels.exact import ACC_LEN
 from .kernels.loop import advance as _advance, local_forces, set_wall_forces, REBUILD
 from .kernels.integrate import close_step
+from .kernels.contact import affine_shear as _affine_shear
 from .kernels.neighbors import (find_pairs, find_wall_pairs, owned_order, nonzero_history,
                                 history_table, lookup_history)
 
@@ -58,7 +59,7 @@ class Engine:
 
     def __init__(self, grains, walls, length, kn, ks, gamma, mu, dt, skin,
                  clamp_attraction=False, history=None, domain=None, rmax=None,
-                 y_origin=0.0, from_refs=False):
+                 y_origin=0.0, from_refs=False, prime=True):
         self.grains = grains
         self.walls = walls
         self.L = float(length)
@@ -90,7 +91,8 @@ class Engine:
         if history is None:
             history = (np.zeros(0, np.int64), np.zeros(0))
         self.rebuild(history, from_refs=from_refs)
-        self.prime()
+        if prime:
+            self.prime()
 
     # ---- parameters the protocols change -------------------------------------------
     @property
@@ -184,6 +186,15 @@ class Engine:
         self.forces()
         g = self.grains
         close_step(g.G, self.F, g.C, g.n_own, self.prm, self.frictional, False, False)
+
+    def affine_shear(self, eps, yb):
+        """Homogeneous shear step of grains and top wall; histories follow (SPEC §7).
+        Forces are stale afterwards: call ``prime``."""
+        g, w = self.grains, self.walls
+        h = w.h
+        _affine_shear(g.G, g.n_tot, self.pa, self.pb, self.S, self.wi, self.wk, self.WS,
+                      w.gx, w.side, w.state, self.prm, eps, yb, h)
+        w.state[1, K.WOFF] += eps * h
 
     def advance(self, nsteps):
         """Advance ``nsteps`` whole steps; afterwards velocities and forces are those of

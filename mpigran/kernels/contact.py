@@ -196,3 +196,44 @@ def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs):
         F[i, FY] += fy
         acc_add(accs[2 * side], -fx)
         acc_add(accs[2 * side + 1], -fy)
+
+
+@njit(cache=True, error_model="numpy")
+def affine_shear(G, n_tot, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, eps, yb, h):
+    """A homogeneous shear step x += eps (y - yb) of the grains (and eps h of the top
+    wall, done by the caller): every contact's shear displacement grows by the relative
+    tangential displacement of its contact points in the step (SPEC §7), taken with the
+    geometry before the step."""
+    L = prm[P_L]
+    for k in range(pa.size):
+        a = pa[k]
+        b = pb[k]
+        dx = seam(G[a, X] - G[b, X], L)
+        dy = G[a, Y] - G[b, Y]
+        rs = G[a, R] + G[b, R]
+        d2 = dx * dx + dy * dy
+        if d2 >= rs * rs:
+            continue
+        ny = dy / np.sqrt(d2)
+        # t = (-n_y, n_x) and the relative displacement is along x
+        S[k] += -eps * dy * ny
+    rw = prm[P_WALLR]
+    for k in range(wi.size):
+        i = wi[k]
+        j = wk[k]
+        side = wside[j]
+        dx = wall_grain_dx(G[i, X], wgx[j], Wst[side, WOFF], L)
+        dy = G[i, Y] - Wst[side, WY]
+        rs = G[i, R] + rw
+        d2 = dx * dx + dy * dy
+        if d2 >= rs * rs:
+            continue
+        ny = dy / np.sqrt(d2)
+        du = eps * (G[i, Y] - yb) - (eps * h if side == 1 else 0.0)
+        WS[k] += -du * ny
+    for i in range(n_tot):
+        x = G[i, X] + eps * (G[i, Y] - yb)
+        x -= L * np.floor(x / L)
+        if x >= L:
+            x -= L
+        G[i, X] = x

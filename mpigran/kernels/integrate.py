@@ -64,6 +64,14 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick):
         ii = 0.0
         if frictional:
             tq = -G[i, R] * F[i, TQ]
+            if c != 0.0:
+                # the background damping also stops spin: a rattler spinning freely would
+                # otherwise keep a relaxation from ever reaching its kinetic threshold
+                w = G[i, W]
+                ci = c / G[i, II]
+                tq -= ci * w
+                if kick:
+                    C[i, A_VISC] += ci * w * w * dt
             F[i, TQ] = tq
         if not kick:
             continue

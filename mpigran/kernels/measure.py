@@ -3,7 +3,8 @@ globally and exactly by the caller)."""
 import numpy as np
 from numba import njit
 
-from .layout import X, Y, VX, VY, W, R, M, II, WY, WOFF, P_KN, P_KS, P_L, P_WALLR
+from .layout import (X, Y, VX, VY, W, R, M, IM, II, WY, WOFF, WVX, WVY, P_KN, P_KS,
+                     P_GAMMA, P_L, P_WALLR)
 
 
 @njit(cache=True, inline="always")
@@ -143,3 +144,65 @@ def non_rattler_coordination(gid, nwall, ea, eb):
             tot += deg[i]
             cnt += 1
     return tot, cnt
+
+
+@njit(cache=True)
+def contact_forces(G, ids, n_own, pa, pb, S, wi, wk, WS, wgx, wside, wids, Wst, prm,
+                   clamp):
+    """Every contact once (free pairs by the rank owning their lower-id grain), with its
+    normal force (spring + dashpot at the current velocities) and tangential force."""
+    from_kn = prm[P_KN]
+    ks = prm[P_KS]
+    gam = prm[P_GAMMA]
+    L = prm[P_L]
+    rw = prm[P_WALLR]
+    n = pa.size + wi.size
+    ci = np.empty(n, np.int64)
+    cj = np.empty(n, np.int64)
+    fn = np.empty(n)
+    ft = np.empty(n)
+    m = 0
+    for k in range(pa.size):
+        a = pa[k]
+        b = pb[k]
+        if a >= n_own:
+            continue
+        dx = _seam(G[a, X] - G[b, X], L)
+        dy = G[a, Y] - G[b, Y]
+        rs = G[a, R] + G[b, R]
+        d2 = dx * dx + dy * dy
+        if d2 >= rs * rs:
+            continue
+        d = np.sqrt(d2)
+        vn = ((G[a, VX] - G[b, VX]) * dx + (G[a, VY] - G[b, VY]) * dy) / d
+        meff = 1.0 / (G[a, IM] + G[b, IM])
+        f = from_kn * (rs - d) - gam * meff * vn
+        if clamp and f < 0.0:
+            f = 0.0
+        ci[m] = ids[a]
+        cj[m] = ids[b]
+        fn[m] = f
+        ft[m] = -ks * S[k]
+        m += 1
+    for k in range(wi.size):
+        i = wi[k]
+        j = wk[k]
+        side = wside[j]
+        dx = G[i, X] - (wgx[j] + Wst[side, WOFF])
+        dx -= L * np.rint(dx / L)
+        dy = G[i, Y] - Wst[side, WY]
+        rs = G[i, R] + rw
+        d2 = dx * dx + dy * dy
+        if d2 >= rs * rs:
+            continue
+        d = np.sqrt(d2)
+        vn = ((G[i, VX] - Wst[side, WVX]) * dx + (G[i, VY] - Wst[side, WVY]) * dy) / d
+        f = from_kn * (rs - d) - gam * vn / G[i, IM]
+        if clamp and f < 0.0:
+            f = 0.0
+        ci[m] = ids[i]
+        cj[m] = wids[j]
+        fn[m] = f
+        ft[m] = -ks * WS[k]
+        m += 1
+    return ci[:m].copy(), cj[:m].copy(), fn[:m].copy(), ft[:m].copy()

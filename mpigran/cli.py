@@ -1,0 +1,143 @@
+"""Command line: ``mpigran run | bench | export | report``.
+
+User errors (a bad scene, an unreadable file, an impossible setting) end the program with
+one line on stderr and exit status 2, before anything is written. Any other failure on
+any rank ends the whole MPI job at once.
+"""
+import argparse
+import json
+import os
+import sys
+import time
+import traceback
+
+from .scene import SceneError
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog="mpigran", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run a scene (serial, or under mpiexec -n P)")
+    r.add_argument("scene", nargs="?", help="scene file (TOML)")
+    r.add_argument("--out", help="output directory (default runs/<name>)")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scene key, e.g. stages.1.velocity=1e-4")
+    r.add_argument("--restart", metavar="CHECKPOINT", help="continue from a checkpoint.h5")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    b = sub.add_parser("bench", help="time the stepping loop of a scene's first stage")
+    b.add_argument("scene")
+    b.add_argument("--steps", type=int, default=2000)
+    b.add_argument("--warmup", type=int, default=50)
+    b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+    e = sub.add_parser("export", help="write a run's snapshots for OVITO")
+    e.add_argument("dir")
+    e.add_argument("--format", choices=("xyz", "lammps-dump"), default="xyz")
+    e.add_argument("--out", help="output file (default DIR/traj.xyz or DIR/traj.dump)")
+    rep = sub.add_parser("report", help="figures and tables from run directories")
+    rep.add_argument("dirs", nargs="+")
+    rep.add_argument("--out", default="report")
+    return p
+
+
+class UserError(Exception):
+    pass
+
+
+def _load(path, overrides):
+    from .scene import load_scene
+    return load_scene(path, overrides)
+
+
+def cmd_run(args):
+    from .simulation import Simulation
+    if args.restart:
+        if args.scene or args.set:
+            raise UserError("run --restart takes no scene file and no --set")
+        sim = Simulation(None, None, progress=not args.quiet, restart=args.restart)
+    else:
+        if not args.scene:
+            raise UserError("run: a scene file is required")
+        scene = _load(args.scene, args.set)
+        out = args.out or os.path.join("runs", scene.name)
+        sim = Simulation(scene, out, progress=not args.quiet)
+    try:
+        sim.run()
+    finally:
+        sim.close()
+    return 0
+
+
+def cmd_bench(args):
+    from .bench import bench
+    scene = _load(args.scene, args.set)
+    res = bench(scene, args.steps, args.warmup)
+    if res is None:
+        return 0
+    if args.json:
+        print(json.dumps(res))
+    else:
+        for k, v in res.items():
+            print(f"{k:>22s}  {v}")
+    return 0
+
+
+def cmd_export(args):
+    from .io import open_run, write_xyz, write_lammps_dump
+    run = open_run(args.dir)
+    walls = run.walls
+    if not walls:
+        raise UserError(f"{args.dir}: the run has no /walls (did it finish?)")
+    length = float(walls["length"][0])
+    ylo, yhi = float(walls["y"].min()), float(walls["y"].max())
+
+    def frames():
+        for s in run.snapshots:
+            yield s, length, ylo, yhi, run.snapshot(s)
+        if run.final:
+            yield int(run.series["step"][-1]), length, ylo, yhi, run.final
+
+    ext = "xyz" if args.format == "xyz" else "dump"
+    out = args.out or os.path.join(args.dir, f"traj.{ext}")
+    writer = write_xyz if args.format == "xyz" else write_lammps_dump
+    n = writer(out, frames())
+    print(f"wrote {n} frames to {out}")
+    return 0
+
+
+def cmd_report(args):
+    from .analysis import report
+    report(args.dirs, args.out)
+    return 0
+
+
+def main(argv=None):
+    args = _parser().parse_args(argv)
+    from .io import InputError
+    from .engine import SimulationError
+    handlers = {"run": cmd_run, "bench": cmd_bench, "export": cmd_export,
+                "report": cmd_report}
+    try:
+        return handlers[args.command](args)
+    except (SceneError, InputError, UserError) as e:
+        print(f"mpigran: error: {e}", file=sys.stderr)
+        return 2
+    except SimulationError as e:
+        print(f"mpigran: run stopped: {e}", file=sys.stderr)
+        _abort_others(3)
+        return 3
+    except KeyboardInterrupt:
+        return 130
+    except Exception:
+        traceback.print_exc()
+        _abort_others(1)
+        return 1
+
+
+def _abort_others(code):
+    """A failure on one rank ends the whole job promptly (no hang in a collective)."""
+    if "mpi4py" in sys.modules:
+        from .domain import world
+        w = world()
+        if w.size > 1:
+            w.abort(code)

@@ -1,0 +1,358 @@
+"""The run driver: scene -> initial state -> stages -> run.h5, checkpoints, progress.
+
+Rank 0 writes every file; the other ranks send it their grains sorted by id, so files
+from runs on different rank counts compare directly.
+"""
+import json
+import math
+import os
+import signal
+import sys
+import time
+
+import numpy as np
+
+from . import __version__
+from .domain import world as _world, StripDomain
+from .engine import Engine
+from .io import RunFile, write_checkpoint, read_checkpoint, InputError
+from .kernels import layout as K
+from .measure import series_row, grain_area
+from .protocols import make_stage
+from .scene import parse_scene
+from .state import make_grains
+from .system import build_system
+from .walls import Walls
+
+
+class Progress:
+    """A progress line on rank 0 when stderr is a terminal (stage, rate, ETA, nu, Z, N)."""
+
+    def __init__(self, enabled):
+        self.enabled = enabled and sys.stderr.isatty()
+        self.t_last = 0.0
+
+    def update(self, text, force=False):
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if force or now - self.t_last > 0.5:
+            self.t_last = now
+            sys.stderr.write("\r" + text[:150].ljust(150))
+            sys.stderr.flush()
+
+    def close(self):
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+class Simulation:
+    def __init__(self, scene, out_dir, world=None, progress=True, restart=None):
+        self.scene = scene
+        self.out_dir = str(out_dir)
+        self.world = world or _world()
+        self.progress = Progress(progress and self.world.root)
+        self._logf = None
+        self._stop_requested = False
+        if restart is None:
+            self._fresh()
+        else:
+            self._restart(restart)
+        self.n_grains = int(self.world.int_sum(np.array([self.engine.grains.n_own]))[0])
+        self.area = grain_area(self.engine, self.world)
+
+    # ---- setup ---------------------------------------------------------------------
+    def _domain(self, grains, length, rmax, skin):
+        if self.world.size == 1:
+            return grains, None
+        dom = StripDomain(self.world, length, rmax, skin)
+        return dom.select_owned(grains), dom
+
+    def _make_engine(self, grains, walls, length, rmax, y0, dt, history=None,
+                     from_refs=False, prime=True):
+        c = self.scene.contact
+        grains, dom = self._domain(grains, length, rmax, self.scene.run.skin)
+        return Engine(grains, walls, length, c.kn, c.ks, c.gamma, c.mu, dt,
+                      self.scene.run.skin, c.clamp_attraction, history=history,
+                      domain=dom, rmax=rmax, y_origin=y0, from_refs=from_refs,
+                      prime=prime)
+
+    def _fresh(self):
+        sysm = build_system(self.scene)
+        self.length = sysm.length
+        self.rmax = sysm.rmax
+        self.y0 = sysm.y_origin
+        self.engine = self._make_engine(sysm.grains, sysm.walls, sysm.length, sysm.rmax,
+                                        sysm.y_origin, sysm.dt)
+        self.stage_index = 0
+        self.prog = {}
+        self.stage_rows = []
+        self.run_file = None
+        if self.world.root:
+            os.makedirs(self.out_dir, exist_ok=True)
+            with open(os.path.join(self.out_dir, "scene.toml"), "w") as f:
+                f.write(self.scene.to_toml())
+            self.run_file = RunFile.create(os.path.join(self.out_dir, "run.h5"),
+                                           self.scene.to_toml(), self.world.size, __version__)
+            self._logf = open(os.path.join(self.out_dir, "log.txt"), "w")
+        self.log(f"mpigran {__version__}: {self.scene.name}, {sysm.grains.n_own} grains, "
+                 f"l = {sysm.length:.6g}, dt = {sysm.dt:.6g}, {self.world.size} rank(s)")
+        e = self.engine
+        (ke, el) = self._energies0()
+        self.audit_origin = (ke, el)
+
+    def _energies0(self):
+        from .measure import energies
+        (ke, el, *_), _ = energies(self.engine, self.world)
+        return ke, el
+
+    def _restart(self, path):
+        arrays, attrs = read_checkpoint(path)
+        self.scene = parse_scene(attrs["scene"], os.path.dirname(os.path.abspath(path)),
+                                 check_files=False)
+        g = arrays["grains"]
+        n = g["ids"].size
+        from .state import Grains
+        grains = Grains(g["G"].copy(), g["C"].copy(), g["ids"].copy(), n)
+        wa = arrays["walls"]
+        walls = Walls(wa["gx"].copy(), wa["side"].copy(), wa["ids"].copy(), wa["start"].copy(),
+                      wa["state"].copy(), float(attrs["wall_radius"]))
+        self.length = float(attrs["length"])
+        self.rmax = float(attrs["rmax"])
+        self.y0 = float(attrs["y_origin"])
+        h = arrays["history"]
+        from .kernels.neighbors import KEY_SHIFT
+        lo = np.minimum(h["i"], h["j"])
+        hi = np.maximum(h["i"], h["j"])
+        keys, first = np.unique(lo * KEY_SHIFT + hi, return_index=True)
+        history = (keys, h["s"][first])
+        F_by_id = g["F"]
+        self.engine = self._make_engine(grains, walls, self.length, self.rmax, self.y0,
+                                        float(attrs["dt"]), history=history,
+                                        from_refs=True, prime=False)
+        e = self.engine
+        # forces of the checkpointed (synchronised) state, placed by id
+        pos = np.searchsorted(g["ids"], e.grains.ids[:e.grains.n_own])
+        e.F[:e.grains.n_own] = F_by_id[pos]
+        e.step = int(attrs["step"])
+        e.rebuilds = int(attrs["rebuilds"])
+        e.prm[K.P_VISC] = float(attrs["damping"])
+        self.stage_index = int(attrs["stage_index"])
+        self.prog = json.loads(attrs["progress"])
+        self.audit_origin = tuple(json.loads(attrs["audit_origin"]))
+        self.stage_rows = json.loads(attrs["stage_rows"])
+        self.run_file = None
+        if self.world.root:
+            self.out_dir = os.path.dirname(os.path.abspath(path))
+            self.run_file = RunFile.open_append(os.path.join(self.out_dir, "run.h5"))
+            self.run_file.truncate_series(int(attrs["rows"]))
+            self.run_file.truncate_snapshots(e.step)
+            self._logf = open(os.path.join(self.out_dir, "log.txt"), "a")
+        self.log(f"restart from {path} at step {e.step} on {self.world.size} rank(s)")
+
+    # ---- output --------------------------------------------------------------------
+    def log(self, msg):
+        if not self.world.root:
+            return
+        if self._logf is not None:
+            self._logf.write(msg + "\n")
+            self._logf.flush()
+        if msg.startswith("warning") or not self.progress.enabled:
+            if msg.startswith("warning"):
+                print(msg, file=sys.stderr)
+
+    def measure_row(self):
+        e = self.engine
+        so = self.prog.get("strain_origin", float(e.walls.state[1, K.WOFF]))
+        return series_row(e, self.world, self.stage_index, so, self.audit_origin, self.area)
+
+    def _write_row(self):
+        row = self.measure_row()
+        self.stage_rows.append({k: row[k] for k in ("nu", "Z", "Z_nr", "N", "sigma",
+                                                     "N_bottom", "sigma_bottom", "h",
+                                                     "kinetic_energy")})
+        if self.run_file is not None:
+            self.run_file.append_series(row)
+        return row
+
+    def collect(self, contacts=False):
+        """Owned grains of every rank on rank 0, sorted by id (None elsewhere)."""
+        e = self.engine
+        g = e.grains
+        n = g.n_own
+        mine = {"ids": g.ids[:n].copy(), "G": g.G[:n].copy(), "C": g.C[:n].copy(),
+                "F": e.F[:n].copy()}
+        hi, hj, hs = e.history_rows()
+        mine["hist"] = (hi, hj, hs)
+        parts = self.world.gather(mine)
+        if parts is None:
+            return None
+        ids = np.concatenate([p["ids"] for p in parts])
+        order = np.argsort(ids)
+        out = {k: np.concatenate([p[k] for p in parts])[order] for k in ("ids", "G", "C", "F")}
+        hi = np.concatenate([p["hist"][0] for p in parts])
+        hj = np.concatenate([p["hist"][1] for p in parts])
+        hs = np.concatenate([p["hist"][2] for p in parts])
+        o = np.lexsort((hj, hi))
+        out["hist"] = (hi[o], hj[o], hs[o])
+        return out
+
+    def _grain_arrays(self, st):
+        G = st["G"]
+        return {"id": st["ids"], "x": G[:, K.X], "y": G[:, K.Y], "vx": G[:, K.VX],
+                "vy": G[:, K.VY], "omega": G[:, K.W], "radius": G[:, K.R]}
+
+    def _contact_arrays(self):
+        from .measure import contact_forces
+        parts = self.world.gather(contact_forces(self.engine))
+        if parts is None:
+            return None
+        ci = np.concatenate([p[0] for p in parts])
+        cj = np.concatenate([p[1] for p in parts])
+        fn = np.concatenate([p[2] for p in parts])
+        ft = np.concatenate([p[3] for p in parts])
+        o = np.lexsort((cj, ci))
+        return {"contact_i": ci[o], "contact_j": cj[o], "fn": fn[o], "ft": ft[o]}
+
+    def snapshot(self):
+        st = self.collect()
+        extra = self._contact_arrays() if self.scene.output.contacts else None
+        if self.run_file is not None:
+            arr = self._grain_arrays(st)
+            if extra:
+                arr.update(extra)
+            self.run_file.write_snapshot(self.engine.step, arr)
+
+    def write_final(self):
+        st = self.collect()
+        extra = self._contact_arrays() if self.scene.output.contacts else None
+        if self.run_file is None:
+            return
+        arr = self._grain_arrays(st)
+        hi, hj, hs = st["hist"]
+        arr.update({"history_i": hi, "history_j": hj, "history_s": hs})
+        if extra:
+            arr.update(extra)
+        self.run_file.write_final(arr)
+        w = self.engine.walls
+        self.run_file.write_walls({"id": w.ids, "x": np.mod(w.gx + w.state[w.side, K.WOFF],
+                                                            self.length),
+                                   "y": w.state[w.side, K.WY], "side": w.side,
+                                   "state": w.state, "length": np.array([self.length])})
+
+    def checkpoint(self):
+        st = self.collect()
+        if self.run_file is None:
+            return
+        self.run_file.flush()
+        e = self.engine
+        w = e.walls
+        hi, hj, hs = st["hist"]
+        arrays = {"grains": {"ids": st["ids"], "G": st["G"], "C": st["C"], "F": st["F"]},
+                  "walls": {"gx": w.gx, "side": w.side, "ids": w.ids, "start": w.start,
+                            "state": w.state},
+                  "history": {"i": hi, "j": hj, "s": hs}}
+        attrs = {"scene": self.scene.to_toml(), "step": e.step, "rebuilds": e.rebuilds,
+                 "dt": e.dt, "damping": float(e.prm[K.P_VISC]), "length": self.length,
+                 "rmax": self.rmax, "y_origin": self.y0, "wall_radius": w.radius,
+                 "stage_index": self.stage_index, "progress": json.dumps(self.prog),
+                 "audit_origin": json.dumps(list(self.audit_origin)),
+                 "stage_rows": json.dumps(self.stage_rows),
+                 "rows": self.run_file.n_rows, "ranks": self.world.size}
+        write_checkpoint(os.path.join(self.out_dir, "checkpoint.h5"), arrays, attrs)
+
+    # ---- running -------------------------------------------------------------------
+    def _show(self, stage, t0, steps0, row=None):
+        e = self.engine
+        rate = (e.step - steps0) / max(time.monotonic() - t0, 1e-9)
+        total = self.prog.get("total") or 0
+        left = max(total - self.prog.get("steps", 0), 0)
+        eta = left / rate if rate > 0 else float("inf")
+        txt = (f"stage {stage.index} {stage.spec.type}: step {e.step} "
+               f"[{self.prog.get('steps', 0)}/{total}] {rate:,.0f} steps/s ETA {eta:,.0f}s")
+        if row is not None:
+            txt += f" nu={row['nu']:.4f} Z={row['Z']:.3f} N={row['N']:.3g}"
+        self.progress.update(txt)
+
+    def _next_chunk(self, stage):
+        e = self.engine
+        out = self.scene.output
+        n = stage.remaining(self, self.prog)
+        for every in (out.series_every, out.snapshot_every, out.checkpoint_every):
+            if every:
+                n = min(n, every - e.step % every)
+        return max(int(n), 0)
+
+    def _after_chunk(self, stage, t0, steps0):
+        e = self.engine
+        out = self.scene.output
+        row = None
+        if e.step % out.series_every == 0:
+            row = self._write_row()
+        if out.snapshot_every and e.step % out.snapshot_every == 0:
+            self.snapshot()
+        if out.checkpoint_every and e.step % out.checkpoint_every == 0:
+            self.checkpoint()
+        self._show(stage, t0, steps0, row)
+
+    def run(self, until_step=None):
+        """Run the remaining stages (or stop at ``until_step``, for tests of restarts)."""
+        self._install_sigterm()
+        t0, steps0 = time.monotonic(), self.engine.step
+        try:
+            while self.stage_index < len(self.scene.stages):
+                spec = self.scene.stages[self.stage_index]
+                stage = make_stage(spec, self.stage_index)
+                if not self.prog.get("started"):
+                    self.prog = {"started": True, "steps": 0}
+                    self.stage_rows = []
+                    stage.start(self, self.prog)
+                    self.log(f"stage {stage.index} {spec.type} starts at step "
+                             f"{self.engine.step}")
+                else:
+                    stage.resume(self, self.prog)
+                while not stage.finished(self, self.prog):
+                    n = self._next_chunk(stage)
+                    if until_step is not None:
+                        n = min(n, until_step - self.engine.step)
+                        if n <= 0:
+                            self.checkpoint()
+                            return False
+                    self.engine.advance(n)
+                    self.prog["steps"] += n
+                    self._after_chunk(stage, t0, steps0)
+                    if self.world.any(self._stop_requested):
+                        self.log("SIGTERM: checkpoint written, stopping")
+                        self.checkpoint()
+                        return False
+                res = stage.results(self, self.prog, self.stage_rows)
+                if self.engine.step % self.scene.output.series_every != 0:
+                    self._write_row()
+                if self.run_file is not None:
+                    self.run_file.write_results(stage.index, spec.type, res)
+                self.log(f"stage {stage.index} {spec.type} done at step {self.engine.step}: "
+                         + ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}"
+                                     for k, v in res.items()))
+                self.stage_index += 1
+                self.prog = {}
+            self.write_final()
+            self.checkpoint()
+            return True
+        finally:
+            self.progress.close()
+
+    def _install_sigterm(self):
+        def handler(signum, frame):
+            self._stop_requested = True
+        try:
+            signal.signal(signal.SIGTERM, handler)
+        except ValueError:
+            pass  # not the main thread
+
+    def close(self):
+        if self.run_file is not None:
+            self.run_file.close()
+            self.run_file = None
+        if self._logf is not None:
+            self._logf.close()
+            self._logf = None
