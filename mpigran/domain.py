@@ -11,8 +11,10 @@ import sys
 import numpy as np
 from mpi4py import MPI
 
-from .kernels.exact import exact_sum, exact_partials, acc_clear, acc_add, acc_value
+from .kernels.exact import exact_sum, exact_partials, acc_clear, acc_merge, acc_value, ACC_LEN
 from .kernels import layout as K
+from .kernels.integrate import open_step, close_step, walls_open, walls_close
+from .kernels.neighbors import KEY_SHIFT
 
 
 class World:
@@ -79,8 +81,198 @@ def world():
     return _WORLD
 
 
+
+class DecompositionError(ValueError):
+    """A rank count the box cannot be cut into."""
+
+
+# ghost fields refreshed every step, and sent once when ghosts are chosen
+_FORWARD = np.array([K.X, K.Y, K.VX, K.VY, K.W])
+
+
 class StripDomain:
-    """One strip of the periodic box per rank (implemented in issue 3)."""
+    """One strip of the periodic box per rank, along x.
+
+    Rank r owns the grains whose position at the last neighbour-list build lies in
+    [r l/P, (r+1) l/P). Grains within one neighbour cutoff (2 R_max + skin) of a strip
+    edge are ghosts of the neighbour strip, chosen at each build and refreshed every step
+    at their owner's wrapped coordinates (the minimum image does the rest). Grains whose
+    build position left the strip migrate at the build with their shear histories.
+    """
 
     def __init__(self, world, length, rmax, skin):
-        raise NotImplementedError("multi-rank runs are not available yet")
+        self.world = world
+        self.P = world.size
+        self.rank = world.rank
+        self.L = float(length)
+        self.halo = 2.0 * rmax + skin
+        self.width = self.L / self.P
+        if self.width < self.halo:
+            best = max(1, int(self.L // self.halo))
+            raise DecompositionError(
+                f"{self.P} ranks: strips of width {self.width:.4g} are narrower than the "
+                f"neighbour cutoff {self.halo:.4g} (2 R_max + skin); at most {best} ranks "
+                "fit this box")
+        self.lo = self.rank * self.width
+        self.hi = self.L if self.rank == self.P - 1 else (self.rank + 1) * self.width
+        self.left = (self.rank - 1) % self.P
+        self.right = (self.rank + 1) % self.P
+        self.neighbours = sorted({self.left, self.right} - {self.rank})
+        self.send_idx = {}
+        self.recv_slices = {}
+        self.phase = 0
+        self.comm = world.comm
+        self._wall_buf = np.zeros((self.P, 4, ACC_LEN))
+
+    # ---- layout ----------------------------------------------------------------------
+    def owner(self, x):
+        return np.minimum((np.asarray(x) / self.width).astype(np.int64), self.P - 1)
+
+    def cell_range(self):
+        return self.lo - self.halo, (self.hi - self.lo) + 2.0 * self.halo, False
+
+    def select_owned(self, grains):
+        """This rank's share of a full grain store (by reference position)."""
+        from .state import Grains
+        n = grains.n_own
+        mine = np.nonzero(self.owner(grains.C[:n, K.XREF]) == self.rank)[0]
+        return Grains(grains.G[mine].copy(), grains.C[mine].copy(), grains.ids[mine].copy(),
+                      mine.size)
+
+    # ---- migration and ghosts (at neighbour-list builds) -------------------------------
+    def migrate(self, e, history):
+        """Send owned grains whose build position left the strip to their new owner,
+        with their shear histories (partner id, s) and audit accumulators. Returns the
+        history table extended by what the migrants brought."""
+        g = e.grains
+        n = g.n_own
+        dest = self.owner(g.C[:n, K.XREF])
+        away = dest != self.rank
+        keys, s = history
+        far = away & ~np.isin(dest, [self.left, self.right, self.rank])
+        if self.world.any(far.any()):
+            bad = g.ids[:n][far]
+            from .engine import SimulationError
+            raise SimulationError(
+                f"step {e.step}: grain(s) {bad[:5].tolist()} moved farther than a strip "
+                "since the last neighbour-list build")
+        out = {}
+        for r in self.neighbours:
+            sel = np.nonzero(dest == r)[0]
+            gid = g.ids[sel]
+            lo = keys // KEY_SHIFT
+            hi = keys - lo * KEY_SHIFT
+            hk = np.isin(lo, gid) | np.isin(hi, gid)
+            out[r] = (g.ids[sel].copy(), g.G[sel].copy(), g.C[sel].copy(), keys[hk], s[hk])
+        stay = np.nonzero(~away)[0]
+        g.G[:stay.size] = g.G[stay]
+        g.C[:stay.size] = g.C[stay]
+        g.ids[:stay.size] = g.ids[stay]
+        g.n_own = stay.size
+        g.n_ghost = 0
+        received = self._exchange(out)
+        allk, alls = [keys], [s]
+        for ids, G, C, hk, hs in received:
+            m = ids.size
+            g.ensure_capacity(g.n_own + m)
+            g.G[g.n_own:g.n_own + m] = G
+            g.C[g.n_own:g.n_own + m] = C
+            g.ids[g.n_own:g.n_own + m] = ids
+            g.n_own += m
+            allk.append(hk)
+            alls.append(hs)
+        keys, first = np.unique(np.concatenate(allk), return_index=True)
+        return keys, np.concatenate(alls)[first]
+
+    def borders(self, e):
+        """Choose the ghosts: owned grains within one cutoff of a strip edge go to that
+        neighbour (once per neighbour, even when P = 2 makes both edges face it)."""
+        g = e.grains
+        n = g.n_own
+        xr = g.C[:n, K.XREF]
+        near_lo = xr - self.lo < self.halo
+        near_hi = self.hi - xr < self.halo
+        sends = {r: np.zeros(n, bool) for r in self.neighbours}
+        if self.left != self.rank:
+            sends[self.left] |= near_lo
+        if self.right != self.rank:
+            sends[self.right] |= near_hi
+        out = {}
+        self.send_idx = {}
+        for r in self.neighbours:
+            idx = np.nonzero(sends[r])[0]
+            self.send_idx[r] = idx
+            out[r] = (g.ids[idx].copy(), g.G[idx].copy(), g.C[idx].copy())
+        received = self._exchange(out)
+        start = n
+        self.recv_slices = {}
+        total = sum(p[0].size for p in received)
+        g.ensure_capacity(n + total)
+        for r, (ids, G, C) in zip(self.neighbours, received):
+            m = ids.size
+            g.G[start:start + m] = G
+            g.C[start:start + m] = C
+            g.ids[start:start + m] = ids
+            self.recv_slices[r] = slice(start, start + m)
+            start += m
+        g.n_ghost = start - n
+        self._fwd_recv = {r: np.empty((sl.stop - sl.start, _FORWARD.size))
+                          for r, sl in self.recv_slices.items()}
+
+    def _exchange(self, out):
+        """Send one object to each neighbour and receive one from each (pickled: only at
+        neighbour-list builds)."""
+        reqs = [self.comm.isend(out[r], dest=r, tag=11) for r in self.neighbours]
+        got = [self.comm.recv(source=r, tag=11) for r in self.neighbours]
+        for q in reqs:
+            q.wait()
+        return got
+
+    # ---- every step --------------------------------------------------------------------
+    def forward(self, e):
+        """Refresh the ghosts' positions, velocities and spins (buffers, no pickling)."""
+        g = e.grains
+        reqs = []
+        for r in self.neighbours:
+            buf = np.ascontiguousarray(g.G[self.send_idx[r]][:, _FORWARD])
+            reqs.append(self.comm.Isend(buf, dest=r, tag=12))
+        for r in self.neighbours:
+            rb = self._fwd_recv[r]
+            self.comm.Recv(rb, source=r, tag=12)
+            sl = self.recv_slices[r]
+            g.G[sl, _FORWARD[0]:_FORWARD[-1] + 1] = rb
+        from mpi4py import MPI as _M
+        _M.Request.Waitall(reqs)
+
+    def reduce_wall_forces(self, Wst, accs):
+        """Global wall forces from every rank's exact partials: correctly rounded, so
+        the walls move identically on every rank and for any rank count."""
+        self.comm.Allgather(np.ascontiguousarray(accs), self._wall_buf)
+        tot = np.zeros((4, ACC_LEN))
+        for r in range(self.P):
+            for a in range(4):
+                acc_merge(tot[a], self._wall_buf[r, a])
+        for side in range(Wst.shape[0]):
+            Wst[side, K.WFX] = acc_value(tot[2 * side])
+            Wst[side, K.WFY] = acc_value(tot[2 * side + 1])
+
+    def advance(self, e, nsteps):
+        """The single-rank compiled loop, step by step, with the exchanges between."""
+        g, w = e.grains, e.walls
+        nsteps = int(nsteps)
+        if nsteps <= 0:
+            return
+        d = open_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional)
+        dw = walls_open(w.state, e.prm)
+        for k in range(nsteps):
+            if self.comm.allreduce(d, op=MPI.MAX) > e._lim2 or dw > e._lim2:
+                e.rebuild()
+            else:
+                self.forward(e)
+            e.forces()
+            e.step += 1
+            last = k == nsteps - 1
+            d = close_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional, not last, True)
+            walls_close(w.state, e.prm)
+            if not last:
+                dw = walls_open(w.state, e.prm)

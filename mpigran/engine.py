@@ -147,7 +147,7 @@ class Engine:
             w.state[:, K.WYREF] = w.state[:, K.WY]
             w.state[:, K.WOFFREF] = w.state[:, K.WOFF]
         if self.domain is not None:
-            self.domain.migrate(self)
+            history = self.domain.migrate(self, history)
         g.permute_owned(owned_order(g.C, g.ids, g.n_own, self.prm))
         if self.domain is not None:
             self.domain.borders(self)
