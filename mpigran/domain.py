@@ -74,6 +74,11 @@ class World:
 _WORLD = None
 
 
+def self_world():
+    """A one-rank world of this process alone (a serial run inside an MPI job)."""
+    return World(MPI.COMM_SELF)
+
+
 def world():
     global _WORLD
     if _WORLD is None:
@@ -120,7 +125,7 @@ class StripDomain:
         self.neighbours = sorted({self.left, self.right} - {self.rank})
         self.send_idx = {}
         self.recv_slices = {}
-        self.phase = 0
+        self.migrated = 0          # grains sent away, for diagnostics and tests
         self.comm = world.comm
         self._wall_buf = np.zeros((self.P, 4, ACC_LEN))
 
@@ -164,6 +169,7 @@ class StripDomain:
             hi = keys - lo * KEY_SHIFT
             hk = np.isin(lo, gid) | np.isin(hi, gid)
             out[r] = (g.ids[sel].copy(), g.G[sel].copy(), g.C[sel].copy(), keys[hk], s[hk])
+        self.migrated += int(away.sum())
         stay = np.nonzero(~away)[0]
         g.G[:stay.size] = g.G[stay]
         g.C[:stay.size] = g.C[stay]

@@ -320,6 +320,7 @@ class Simulation:
                             return False
                     self.engine.advance(n)
                     self.prog["steps"] += n
+                    _maybe_fail(self)
                     self._after_chunk(stage, t0, steps0)
                     if self.world.any(self._stop_requested):
                         self.log("SIGTERM: checkpoint written, stopping")
@@ -356,3 +357,14 @@ class Simulation:
         if self._logf is not None:
             self._logf.close()
             self._logf = None
+
+
+def _maybe_fail(sim):
+    """Fault injection for the tests of job teardown: MPIGRAN_FAULT="rank:step" raises on
+    that rank at the first output point at or after that step."""
+    spec = os.environ.get("MPIGRAN_FAULT")
+    if not spec:
+        return
+    rank, step = (int(v) for v in spec.split(":"))
+    if sim.world.rank == rank and sim.engine.step >= step:
+        raise RuntimeError(f"injected failure on rank {rank} at step {sim.engine.step}")

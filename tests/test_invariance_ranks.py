@@ -1,0 +1,42 @@
+"""The 3- and 4-rank invariance check (SPEC §4): `mpigran run` under the project's own
+mpiexec on 3 and 4 ranks gives /final and /series bitwise equal to a serial run."""
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mpigran.io import open_run
+from mpigran.simulation import Simulation
+from mpigran.domain import self_world
+from scenes import sheared_layer, write_scene
+
+MPIEXEC = os.path.join(os.path.dirname(sys.executable), "mpiexec")
+
+
+def run_mpi(n, scene_path, out, env=None, timeout=600):
+    cmd = [MPIEXEC, "-n", str(n), sys.executable, "-m", "mpigran", "run", str(scene_path),
+           "--out", str(out), "--quiet"]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, **(env or {})})
+
+
+@pytest.mark.skipif(not os.path.exists(MPIEXEC), reason="no mpiexec beside this Python")
+@pytest.mark.parametrize("shear", ["shear_cvbc", "shear_cfbc"])
+def test_three_and_four_ranks_equal_one(tmp_path, shear):
+    scene = sheared_layer(shear, steps=1500)
+    sp = write_scene(tmp_path / "scene.toml", scene)
+    sim = Simulation(scene, tmp_path / "ser", world=self_world(), progress=False)
+    sim.run()
+    sim.close()
+    a = open_run(tmp_path / "ser")
+    for n in (3, 4):
+        r = run_mpi(n, sp, tmp_path / f"p{n}")
+        assert r.returncode == 0, r.stderr
+        b = open_run(tmp_path / f"p{n}")
+        assert b.attrs["ranks"] == n, "mpiexec must be MPICH's, not another MPI's"
+        for k in a.final:
+            assert np.array_equal(a.final[k], b.final[k]), (n, k)
+        for k in a.series:
+            assert np.array_equal(a.series[k], b.series[k]), (n, k)
