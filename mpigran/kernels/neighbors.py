@@ -27,19 +27,32 @@ def _seam(dx, L):
     return dx
 
 
+@njit(cache=True, inline="always")
+def _spread(v):
+    # the bits of a 16-bit integer moved to the even positions of a 32-bit one
+    v &= 0xFFFF
+    v = (v | (v << 8)) & 0x00FF00FF
+    v = (v | (v << 4)) & 0x0F0F0F0F
+    v = (v | (v << 2)) & 0x33333333
+    v = (v | (v << 1)) & 0x55555555
+    return v
+
+
 @njit(cache=True)
 def order_keys(C, ids, n, prm):
-    """Global sort key of each grain: its cell on the fixed global grid (cell side
-    ``P_CELL``, rows from ``P_Y0``) at its reference position, then its id."""
+    """Global sort key of each grain: the Morton (Z-order) index of its cell on a fixed
+    global grid of cells about one grain wide, at its reference position, then its id.
+    Z-order keeps a grain's neighbours close in memory (better than rows of cells, whose
+    neighbours one row up are a box length away)."""
     L = prm[P_L]
-    cs = prm[P_CELL]
-    ncx = max(1, int(L / cs))
+    ncx = min(max(1, int(L)), 65535)
     cw = L / ncx
     key = np.empty(n, np.int64)
     for i in range(n):
         cx = min(int(C[i, XREF] / cw), ncx - 1)
-        cy = int(np.floor((C[i, YREF] - prm[P_Y0]) / cs)) + _CY_OFFSET
-        key[i] = (np.int64(cy) * ncx + cx) * KEY_SHIFT + ids[i]
+        cy = min(max(int(np.floor((C[i, YREF] - prm[P_Y0]) / cw)), 0), 65535)
+        z = _spread(np.int64(cx)) | (_spread(np.int64(cy)) << 1)
+        key[i] = z * KEY_SHIFT + ids[i]
     return key
 
 
