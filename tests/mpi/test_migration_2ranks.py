@@ -1,0 +1,214 @@
+"""Migration, ghosts and history transfer on two ranks, against a serial engine, bitwise.
+
+Each test builds a small hand-made state, runs it with a ``StripDomain`` on the two
+ranks of COMM_WORLD (each rank passing only the grains it owns) and, on every rank, the
+same state with ``domain=None`` on the full store. After every step the owned grains of
+each rank (x, y, vx, vy, omega) and every shear history a rank holds (pair and wall
+contacts) must equal the serial run's bits, and the union of the ranks' owned grains must
+be the whole system, each grain exactly once, owned by the strip of its build position.
+
+Verdicts are broadcast so that every rank asserts the same thing (a failure on one rank
+alone would leave the other in a collective of the next test), and a watchdog ends the
+process if a test hangs.
+
+Run: /work/venv/bin/mpiexec -n 2 /work/venv/bin/python -m pytest -q --with-mpi tests/mpi
+"""
+import faulthandler
+import types
+
+import numpy as np
+import pytest
+
+from mpigran.domain import world, StripDomain, DecompositionError
+from mpigran.engine import Engine, SimulationError
+from mpigran.kernels import layout as K
+from mpigran.kernels.neighbors import KEY_SHIFT
+from mpigran.state import make_grains
+from mpigran.walls import Walls
+
+pytestmark = pytest.mark.mpi(min_size=2)
+
+KN, KS, GAMMA, MU = 1.0, 0.5, 1.0, 0.5
+DT = 0.02
+SKIN = 0.2
+RMAX = 0.5
+HEIGHT = 12.0          # wall centre lines at y = 0 and y = HEIGHT
+WALL_ID0 = 1000
+FIELDS = [K.X, K.Y, K.VX, K.VY, K.W]
+NAMES = ["x", "y", "vx", "vy", "omega"]
+
+
+@pytest.fixture(autouse=True)
+def _two_ranks_and_watchdog():
+    w = world()
+    assert w.size == 2, "launch with the project's own mpiexec -n 2 (not OpenMPI's)"
+    # a rank left waiting in a collective must not hang the suite
+    faulthandler.dump_traceback_later(120, exit=True)
+    w.barrier()
+    yield
+    faulthandler.cancel_dump_traceback_later()
+    w.barrier()
+
+
+# ---- building states -------------------------------------------------------------------
+def grains_from(rows, mass=1.0):
+    """rows: (id, x, y, vx, vy, omega, radius)."""
+    a = np.array(rows, dtype=float)
+    m = np.full(a.shape[0], float(mass))
+    return make_grains(a[:, 0].astype(np.int64), a[:, 1], a[:, 2], a[:, 3], a[:, 4],
+                       a[:, 5], a[:, 6], m)
+
+
+def walls_for(length):
+    return Walls.regular(length, 0.0, HEIGHT, 1.0, WALL_ID0, 1.0)
+
+
+def engines(rows, length, mu=MU, mass=1.0, rmax=RMAX):
+    """(serial engine on the full store, parallel engine on this rank's share)."""
+    ser = Engine(grains_from(rows, mass), walls_for(length), length, KN, KS, GAMMA, mu, DT,
+                 SKIN, domain=None, rmax=rmax)
+    dom = StripDomain(world(), length, rmax, SKIN)
+    mine = dom.select_owned(grains_from(rows, mass))
+    par = Engine(mine, walls_for(length), length, KN, KS, GAMMA, mu, DT, SKIN, domain=dom,
+                 rmax=rmax)
+    return ser, par
+
+
+# ---- comparing ---------------------------------------------------------------------------
+def agree(ok, msg=""):
+    """The same verdict on every rank: all ranks pass, or all fail with the messages."""
+    w = world()
+    verdicts = w.comm.allgather((bool(ok), msg))
+    bad = [f"rank {r}: {m}" for r, (o, m) in enumerate(verdicts) if not o]
+    assert not bad, "; ".join(bad)
+
+
+def _by_id(e):
+    g = e.grains
+    n = g.n_own
+    return {int(i): k for k, i in enumerate(g.ids[:n])}
+
+
+def pair_s(e, a, b):
+    """Shear displacement of the pair of ids (a, b) in this engine's list, None if the
+    pair is not listed here."""
+    g = e.grains
+    ia, ib = g.ids[e.pa], g.ids[e.pb]
+    k = np.nonzero(((ia == a) & (ib == b)) | ((ia == b) & (ib == a)))[0]
+    assert k.size <= 1, f"pair ({a}, {b}) listed {k.size} times"
+    return None if k.size == 0 else float(e.S[k[0]])
+
+
+def histories(e, owned_only):
+    """{canonical key: s} of every nonzero pair and wall history an engine holds (on a
+    rank: the pairs with at least one owned grain, which is all it lists)."""
+    g = e.grains
+    n = g.n_own
+    out = {}
+    for a, b, s in zip(e.pa, e.pb, e.S):
+        if s != 0.0:
+            i, j = int(g.ids[a]), int(g.ids[b])
+            out[(min(i, j), max(i, j))] = s
+    for a, k, s in zip(e.wi, e.wk, e.WS):
+        if s != 0.0:
+            out[(int(g.ids[a]), int(e.walls.ids[k]))] = s
+    if owned_only:
+        own = set(int(i) for i in g.ids[:n])
+        out = {k: v for k, v in out.items() if k[0] in own or k[1] in own}
+    return out
+
+
+def bits(v):
+    return np.float64(v).view(np.uint64)
+
+
+def compare(ser, par, step):
+    """Problems (strings) of this rank's parallel state against the serial one."""
+    probs = []
+    gs, gp = ser.grains, par.grains
+    sidx = _by_id(ser)
+    n = gp.n_own
+    for k in range(n):
+        gid = int(gp.ids[k])
+        j = sidx.get(gid)
+        if j is None:
+            probs.append(f"step {step}: grain {gid} unknown to the serial run")
+            continue
+        a = gp.G[k, FIELDS]
+        b = gs.G[j, FIELDS]
+        if not np.array_equal(a.view(np.uint64), b.view(np.uint64)):
+            d = {nm: (float(x), float(y)) for nm, x, y in zip(NAMES, a, b) if x != y or
+                 bits(x) != bits(y)}
+            probs.append(f"step {step}: grain {gid} (parallel, serial) {d}")
+    # shear histories: every pair this rank lists with an owned grain, and every serial
+    # history that touches an owned grain, must be here with the same bits
+    hs = histories(ser, owned_only=False)
+    hp = histories(par, owned_only=True)
+    own = set(int(i) for i in gp.ids[:n])
+    want = {k: v for k, v in hs.items() if k[0] in own or k[1] in own}
+    for key in sorted(set(want) | set(hp)):
+        a, b = hp.get(key), want.get(key)
+        if a is None or b is None or bits(a) != bits(b):
+            probs.append(f"step {step}: history {key} parallel {a} serial {b}")
+    # the ghost copies of a pair must carry the same s as the owner's copy
+    return probs
+
+
+def ownership(par):
+    """{id: rank} of the owned grains of every rank, on every rank; checks that every
+    grain is owned exactly once, by the strip of its build position."""
+    w = world()
+    g = par.grains
+    n = g.n_own
+    mine = (w.rank, g.ids[:n].copy(), g.C[:n, K.XREF].copy())
+    parts = w.comm.allgather(mine)
+    own = {}
+    dup = []
+    wrong = []
+    width = par.domain.width
+    for r, ids, xr in parts:
+        for i, x in zip(ids, xr):
+            if int(i) in own:
+                dup.append(int(i))
+            own[int(i)] = r
+            if min(int(x / width), w.size - 1) != r:
+                wrong.append((int(i), float(x), r))
+    return own, dup, wrong
+
+
+def run_and_compare(ser, par, nsteps, every=1, on_step=None):
+    """Advance both engines ``every`` steps at a time, comparing after each chunk.
+    Returns the list of {id: owner} maps, one per chunk."""
+    n_all = ser.grains.n_own
+    owners = []
+    for k in range(0, nsteps, every):
+        ser.advance(every)
+        par.advance(every)
+        step = par.step
+        assert ser.step == step
+        probs = compare(ser, par, step)
+        own, dup, wrong = ownership(par)
+        if dup:
+            probs.append(f"step {step}: grains owned twice {dup}")
+        if len(own) != n_all:
+            probs.append(f"step {step}: {len(own)} grains owned, {n_all} in the system")
+        if wrong:
+            probs.append(f"step {step}: owner is not the strip of XREF {wrong[:3]}")
+        agree(not probs, "; ".join(probs[:4]))
+        owners.append(own)
+        if on_step is not None:
+            on_step(step, own)
+    return owners
+
+
+def migrated(par):
+    return int(world().int_sum([par.domain.migrated])[0])
+
+
+def switch_steps(owners, gid):
+    """Chunk indices at which grain ``gid`` changed owner, with (from, to)."""
+    out = []
+    for k in range(1, len(owners)):
+        if owners[k][gid] != owners[k - 1][gid]:
+            out.append((k, owners[k - 1][gid], owners[k][gid]))
+    return out

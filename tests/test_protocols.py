@@ -1,0 +1,188 @@
+"""The paper's protocols end to end (issue 4's "must show"), on the paper's 12x12 grains."""
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mpigran.domain import self_world
+from mpigran.io import open_run
+from mpigran.scene import parse_scene
+from mpigran.simulation import Simulation
+
+
+def static_scene(nu, mu, extra_stages="", n_side=12):
+    return parse_scene(f"""
+name = "static"
+[grains]
+n_side = {n_side}
+seed = 2
+[contact]
+mu = {mu}
+[box]
+solid_fraction = {nu}
+[output]
+series_every = 100
+[[stages]]
+type = "compact"
+[[stages]]
+type = "relax"
+{extra_stages}
+""", ".")
+
+
+def run(scene, out, until_step=None, world=None):
+    sim = Simulation(scene, out, world=world or self_world(), progress=False)
+    finished = sim.run(until_step=until_step)
+    sim.close()
+    return sim, finished
+
+
+def results(out):
+    return open_run(out).results
+
+
+@pytest.mark.parametrize("mu", [0.0, 0.5])
+def test_static_protocol_loose_and_dense(tmp_path, mu):
+    """Well below nu_c grains end apart, well above they carry stress (paper, Fig. 2).
+    Frictional grains may keep tiny self-stressed clusters after relaxation (their
+    tangential springs hold them, overlaps ~1e-8), so for mu > 0 'Z = 0, N = 0' holds as
+    in the paper: no rigid cluster (Z_nr = 0), and stress and stored energy negligible
+    against the dense packing's."""
+    out = {}
+    for nu in (0.78, 0.88):
+        d = tmp_path / f"nu{nu}"
+        run(static_scene(nu, mu), d)
+        res = results(d)["1_relax"]
+        s = open_run(d).series
+        assert res["converged"]
+        assert abs(s["nu"][-1] - nu) < 1e-12, "the measured nu is the requested one"
+        out[nu] = (res, s["energy_elastic"][-1])
+    (loose, e_loose), (dense, e_dense) = out[0.78], out[0.88]
+    assert dense["Z"] > 3.0 and dense["N"] > 0.0
+    assert loose["Z_nr"] == 0.0
+    assert abs(loose["N"]) < 1e-6 * dense["N"] and abs(loose["N_bottom"]) < 1e-6 * dense["N"]
+    assert e_loose < 1e-9 * e_dense
+    if mu == 0.0:
+        assert loose["Z"] == 0.0 and loose["N"] == 0.0
+
+
+def test_shear_modulus_independent_of_step(tmp_path):
+    """G = delta(sigma)/eps is the same for eps = 1e-6, 1e-5, 1e-4 within 5% (linear
+    response; SPEC §2), three steps applied one after another on one relaxed packing."""
+    # the residual stress of a relaxation must lie well below G eps = 2e-7 at eps = 1e-6:
+    # the default threshold (1e-14 per grain) leaves ~3e-7, so relax deeper here
+    steps = "".join(f'[[stages]]\ntype = "step_strain"\nstrain = {e}\nke_threshold = 1e-20\n'
+                    for e in (1e-6, 1e-5, 1e-4))
+    run(static_scene(0.88, 0.5, steps).with_overrides(["stages.1.ke_threshold=1e-20"]),
+        tmp_path)
+    res = results(tmp_path)
+    G = [res[f"{i}_step_strain"]["G"] for i in (2, 3, 4)]
+    assert all(r["converged"] for k, r in res.items() if "step_strain" in k)
+    assert min(G) > 0
+    assert max(G) / min(G) < 1.05, G
+
+
+def test_cfbc_wall_settles_where_grains_carry_the_applied_stress(tmp_path):
+    """Under CFBC the mean normal stress of the grains on the top wall equals the applied
+    N within its (block-averaged) standard error: the wall's mean acceleration vanishes
+    in a steady state, M <dv/dt> = <F_y> - N l."""
+    N = 1e-3
+    scene = static_scene(0.84, 0.5, f"""
+[[stages]]
+type = "shear_cfbc"
+normal_stress = {N}
+velocity = 1e-3
+steps = 40000
+""")
+    run(scene, tmp_path)
+    r = results(tmp_path)["2_shear_cfbc"]
+    assert abs(r["N_mean"] - N) < 3 * r["N_sem"] + 1e-3 * N, (r["N_mean"], r["N_sem"])
+    # h settled: the spread of h is small against h
+    assert r["h_std"] < 0.05 * r["h_mean"]
+
+
+def _audit(tmp_path, dt):
+    scene = static_scene(0.84, 0.5, """
+[[stages]]
+type = "shear_cvbc"
+velocity = 0.01
+time = 400.0
+""").with_overrides([f"run.dt={dt}"])
+    out = tmp_path / f"dt{dt}"
+    run(scene, out)
+    s = open_run(out).series
+    st = s["stage"] == 2
+    work = s["work_walls"][st] - s["work_walls"][st][0]
+    res = s["audit_residual"][st] - s["audit_residual"][st][0]
+    return abs(res[-1]) / abs(work[-1]), work[-1]
+
+
+def test_energy_audit_residual_small_and_first_order(tmp_path):
+    """Work of the walls = kinetic + elastic change + dashpot + slip + viscous + opening
+    losses; the residual of the discrete balance is O(dt) (SPEC §7)."""
+    tc = math.pi / math.sqrt(2 - 0.25)
+    r50, w50 = _audit(tmp_path, tc / 50)
+    r100, w100 = _audit(tmp_path, tc / 100)
+    assert w50 > 0 and w100 > 0
+    assert r50 < 0.05, r50
+    assert r100 < r50, (r50, r100)
+
+
+def _equal_runs(a, b):
+    ra, rb = open_run(a), open_run(b)
+    for k in ra.final:
+        assert np.array_equal(ra.final[k], rb.final[k]), k
+    for k in ra.series:
+        assert np.array_equal(ra.series[k], rb.series[k]), k
+
+
+RESTART_STAGES = """
+[[stages]]
+type = "shear_cvbc"
+velocity = 0.05
+steps = 3000
+"""
+
+
+def test_restart_is_bitwise_on_one_rank(tmp_path):
+    scene = static_scene(0.84, 0.5, RESTART_STAGES).with_overrides(
+        ["stages.1.max_steps=3000", "output.checkpoint_every=500"])
+    run(scene, tmp_path / "full")
+    sim, finished = run(scene, tmp_path / "cut", until_step=9000)
+    assert not finished
+    sim2 = Simulation(None, None, world=self_world(), progress=False,
+                      restart=str(tmp_path / "cut" / "checkpoint.h5"))
+    assert sim2.run()
+    sim2.close()
+    _equal_runs(tmp_path / "full", tmp_path / "cut")
+
+
+MPIEXEC = os.path.join(os.path.dirname(sys.executable), "mpiexec")
+
+
+@pytest.mark.skipif(not os.path.exists(MPIEXEC), reason="no mpiexec beside this Python")
+def test_restart_on_two_ranks_equals_uninterrupted(tmp_path):
+    scene = static_scene(0.84, 0.5, RESTART_STAGES).with_overrides(
+        ["stages.1.max_steps=3000"])
+    run(scene, tmp_path / "full")
+    run(scene, tmp_path / "cut", until_step=9000)
+    r = subprocess.run([MPIEXEC, "-n", "2", sys.executable, "-m", "mpigran", "run",
+                        "--restart", str(tmp_path / "cut" / "checkpoint.h5"), "--quiet"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    _equal_runs(tmp_path / "full", tmp_path / "cut")
+
+
+def test_bad_scene_one_line_error_and_nothing_written(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "bad"\n[grains]\ncount = -3\n[box]\nsolid_fraction = 0.8\n'
+                   '[[stages]]\ntype = "relax"\n')
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "mpigran", "run", str(bad), "--out", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and "grains.count" in r.stderr
+    assert not out.exists()
