@@ -111,16 +111,33 @@ def cmd_report(args):
     return 0
 
 
+def _warm_cache_once():
+    """Under MPI, rank 0 compiles the kernels into numba's cache while the others wait,
+    so that ranks never race on writing the cache."""
+    from .domain import world
+    w = world()
+    if w.size > 1:
+        if w.root:
+            from .warm import warm
+            warm()
+        w.barrier()
+
+
 def main(argv=None):
     args = _parser().parse_args(argv)
+    if args.command in ("run", "bench"):
+        _warm_cache_once()
     from .io import InputError
     from .engine import SimulationError
+    from .domain import DecompositionError
     handlers = {"run": cmd_run, "bench": cmd_bench, "export": cmd_export,
                 "report": cmd_report}
     try:
         return handlers[args.command](args)
-    except (SceneError, InputError, UserError) as e:
-        print(f"mpigran: error: {e}", file=sys.stderr)
+    except (SceneError, InputError, UserError, DecompositionError) as e:
+        # every rank meets the same bad input; one line from rank 0 is enough
+        if _rank() == 0:
+            print(f"mpigran: error: {e}", file=sys.stderr)
         return 2
     except SimulationError as e:
         print(f"mpigran: run stopped: {e}", file=sys.stderr)
@@ -132,6 +149,13 @@ def main(argv=None):
         traceback.print_exc()
         _abort_others(1)
         return 1
+
+
+def _rank():
+    if "mpi4py" not in sys.modules:
+        return 0
+    from .domain import world
+    return world().rank
 
 
 def _abort_others(code):

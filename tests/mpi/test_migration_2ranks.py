@@ -212,3 +212,98 @@ def switch_steps(owners, gid):
         if owners[k][gid] != owners[k - 1][gid]:
             out.append((k, owners[k - 1][gid], owners[k][gid]))
     return out
+
+
+# ---- (a) crossings of the middle edge in both directions on the same step ---------------
+L12 = 12.0          # strips [0, 6) and [6, 12)
+
+
+def test_crossings_both_ways_same_step():
+    rows = [
+        # id, x, y, vx, vy, omega, radius
+        (1, 5.70, 3.0, +0.5, 0.0, 0.0, 0.5),     # 1 and 2 cross x = 6 on the same step,
+        (2, 6.30, 4.5, -0.5, 0.0, 0.0, 0.5),     # in opposite directions
+        (3, 5.00, 6.0, +0.6, 0.0, 0.0, 0.5),     # a glancing collision on the edge: both
+        (4, 7.00, 6.6, -0.6, 0.0, 0.0, 0.45),    # cross while in contact
+        (5, 0.30, 8.0, -0.4, 0.0, 0.0, 0.5),     # the other edge (the seam), both ways
+        (6, 11.60, 9.5, +0.4, 0.0, 0.0, 0.4),
+        (7, 5.00, 10.0, +0.3, 0.0, 0.5, 0.5),    # a train of touching spinning grains
+        (8, 5.98, 10.0, +0.3, 0.0, -0.5, 0.5),   # straddling the edge
+        (9, 6.96, 10.0, +0.3, 0.0, 0.5, 0.5),
+        (10, 6.10, 1.6, 0.0, 0.0, 0.0, 0.5),     # at rest on the edge: a ghost of rank 0
+    ]
+    ser, par = engines(rows, L12)
+    owners = run_and_compare(ser, par, 300)
+    s1, s2 = switch_steps(owners, 1), switch_steps(owners, 2)
+    assert s1 and s2 and s1[0][1:] == (0, 1) and s2[0][1:] == (1, 0), (s1, s2)
+    assert s1[0][0] == s2[0][0], f"1 and 2 must migrate at the same build: {s1} {s2}"
+    for gid, way in ((3, (0, 1)), (4, (1, 0)), (5, (0, 1)), (6, (1, 0)), (8, (0, 1))):
+        sw = switch_steps(owners, gid)
+        assert sw and sw[0][1:] == way, (gid, sw)
+    assert migrated(par) >= 8
+    assert par.rebuilds > 10
+
+
+# ---- (b) a sliding frictional contact across the edge, before and after migration -------
+def test_sliding_contact_across_edge_keeps_history():
+    rows = [
+        (1, 5.52, 5.0, +0.55, +0.2, 0.0, 0.5),   # A on rank 0, B on rank 1, overlapping,
+        (2, 6.50, 5.0, +0.45, -0.2, 0.0, 0.5),   # approaching and sliding; A crosses
+        (3, 6.05, 8.0, -0.3, +0.05, 1.0, 0.5),   # C above D... both on rank 1 near the edge,
+        (4, 6.05, 8.98, -0.3, -0.05, 1.0, 0.5),  # spinning: they migrate together
+        (5, 5.90, 0.90, +0.4, -0.05, 0.0, 0.5),  # sliding on the bottom wall across x = 6
+    ]
+    ser, par = engines(rows, L12)
+    w = world()
+    log = []
+
+    def on_step(step, own):
+        ss = pair_s(ser, 1, 2)
+        sp = pair_s(par, 1, 2)
+        cs = pair_s(ser, 3, 4)
+        cp = pair_s(par, 3, 4)
+        log.append((step, own[1], own[2], own[3], own[4], own[5], ss, cs,
+                    w.comm.allgather(sp), w.comm.allgather(cp)))
+
+    owners = run_and_compare(ser, par, 150, on_step=on_step)
+    # the pair (1, 2) is in sliding contact while 1 migrates
+    sw = switch_steps(owners, 1)
+    assert sw and sw[0][1:] == (0, 1), sw
+    k = sw[0][0]
+    before, after = log[k - 1], log[k]
+    for row in (before, after):
+        assert row[6] is not None and row[6] != 0.0, "pair (1, 2) must carry s across"
+    # before: straddling, listed on both ranks with the serial bits; after: both on rank 1
+    assert before[1] == 0 and before[2] == 1
+    assert [bits(v) for v in before[8]] == [bits(before[6])] * 2, before
+    assert after[1] == 1 and after[2] == 1
+    assert bits(after[8][1]) == bits(after[6]), after
+    # the slip loss shows the contact slid
+    # pair (3, 4): history held only by rank 1 (both ghosts on rank 0) until they both
+    # migrate to rank 0 at one build, which must bring the history along
+    sc = switch_steps(owners, 3)
+    sd = switch_steps(owners, 4)
+    assert sc and sd and sc[0] == sd[0] and sc[0][1:] == (1, 0), (sc, sd)
+    k = sc[0][0]
+    before, after = log[k - 1], log[k]
+    assert before[7] not in (None, 0.0) and after[7] not in (None, 0.0)
+    assert before[9][0] is None, "pair (3, 4) of two ghosts must not be listed on rank 0"
+    assert bits(before[9][1]) == bits(before[7])
+    assert after[9][0] is not None and bits(after[9][0]) == bits(after[7]), after
+    # the wall contact of grain 5 carried its history across (checked by compare) and
+    # the grain did migrate while in contact
+    s5 = switch_steps(owners, 5)
+    assert s5 and s5[0][1:] == (0, 1), s5
+    wall5 = [key for key in histories(ser, False) if key[0] == 5]
+    slid = _gather_column(par, K.A_FRIC)
+    assert slid[1] > 0.0 and slid[3] > 0.0, slid
+
+
+def _gather_column(e, col):
+    """{id: C[:, col]} of the owned grains of every rank."""
+    g = e.grains
+    n = g.n_own
+    out = {}
+    for ids, v in world().comm.allgather((g.ids[:n].copy(), g.C[:n, col].copy())):
+        out.update({int(i): float(x) for i, x in zip(ids, v)})
+    return out

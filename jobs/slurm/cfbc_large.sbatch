@@ -1,0 +1,17 @@
+#!/bin/bash
+# A large CFBC run on a cluster: one MPI rank per core, strips along x.
+# Install mpigran once without the mpich extra, against the cluster's MPI:
+#   module load python openmpi   (or your site's modules)
+#   python -m venv ~/mpigran-env && . ~/mpigran-env/bin/activate
+#   pip install -e ".[test]"     (mpi4py then builds against the loaded MPI)
+#SBATCH --job-name=mpigran-cfbc
+#SBATCH --nodes=1
+#SBATCH --ntasks=32
+#SBATCH --time=24:00:00
+set -euo pipefail
+. ~/mpigran-env/bin/activate
+# each rank compiles nothing: warm the numba cache once on one rank first
+python -c "import mpigran.warm as w; w.warm()"
+srun mpigran run jobs/large/cfbc_256x256.toml --out "runs/cfbc_256x256_${SLURM_JOB_ID}" --quiet
+# continue a run that hit the time limit:
+#   srun mpigran run --restart runs/cfbc_256x256_<id>/checkpoint.h5 --quiet

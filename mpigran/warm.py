@@ -1,0 +1,32 @@
+"""Compile every kernel once into numba's cache, on one process.
+
+Ranks of an MPI job then load the cache instead of racing to write it. The CLI calls
+``warm`` on rank 0 before the other ranks start their work."""
+import numpy as np
+
+
+def warm():
+    from .engine import Engine
+    from .kernels import layout as K
+    from .measure import contact_forces, energies, coordination
+    from .state import make_grains
+    from .walls import Walls
+    from .domain import self_world
+    w1 = self_world()
+    n = 6
+    x = np.linspace(1.0, 9.0, n)
+    y = np.full(n, 2.0) + 0.3 * np.arange(n)
+    for mu in (0.5, 0.0):
+        g = make_grains(np.arange(1, n + 1), x, y, np.full(n, 0.1), np.zeros(n), np.zeros(n),
+                        np.full(n, 0.5), np.ones(n))
+        walls = Walls.regular(10.0, 0.0, 5.0, 1.0, 100, 1.0)
+        walls.set_mode(1, K.CFBC, vx=0.01, normal_stress=1e-3)
+        e = Engine(g, walls, 10.0, 1.0, 0.5, 1.0, mu, 0.02, 0.2, rmax=0.5)
+        e.set_damping(0.01)
+        e.advance(5)
+        e.affine_shear(1e-6, 0.5)
+        e.prime()
+        e.rebuild()
+        energies(e, w1)
+        coordination(e, w1)
+        contact_forces(e)
