@@ -57,9 +57,10 @@ def order_keys(C, ids, n, prm):
 
 
 @njit(cache=True)
-def _cell_grid(C, n_tot, L, xo, width, periodic, cs):
-    """Counting sort of grains [0, n_tot) by reference position into cells of side >= cs
-    over the x range [xo, xo + width) (periodic when that is the whole box)."""
+def _cell_grid(C, n_tot, L, xo, width, periodic, cs, ncx):
+    """Counting sort of grains [0, n_tot) by reference position into ``ncx`` columns over
+    the x range [xo, xo + width) (periodic when that is the whole box) and rows of
+    height cs."""
     ymin = np.inf
     ymax = -np.inf
     for i in range(n_tot):
@@ -69,7 +70,6 @@ def _cell_grid(C, n_tot, L, xo, width, periodic, cs):
     if n_tot == 0:
         ymin = 0.0
         ymax = 0.0
-    ncx = max(1, int(width / cs))
     ncy = max(1, int((ymax - ymin) / cs) + 1)
     cwx = width / ncx
     cell = np.empty(n_tot, np.int64)
@@ -94,15 +94,6 @@ def _cell_grid(C, n_tot, L, xo, width, periodic, cs):
     return ncx, ncy, cell, start, items
 
 
-@njit(cache=True)
-def _x_offsets(ncx, periodic):
-    if periodic and ncx == 1:
-        return np.array([0])
-    if periodic and ncx == 2:
-        return np.array([0, 1])
-    return np.array([-1, 0, 1])
-
-
 def find_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic):
     """Half pair list of grains whose reference positions are closer than
     R_i + R_j + skin, oriented with the lower global id first, in the global order;
@@ -111,90 +102,126 @@ def find_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic):
     while True:
         pa = np.empty(cap, np.int64)
         pb = np.empty(cap, np.int64)
-        n = _find_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, pa, pb)
+        n = _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, pa, pb)
         if n <= cap:
-            return pa[:n], pb[:n]
+            return _global_order(C, ids, n_tot, prm, pa[:n], pb[:n])
         cap = n
 
 
 @njit(cache=True)
-def _find_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, pa, pb):
-    # fills pa, pb up to their size and returns the number of pairs (which may exceed it:
-    # the caller retries). The arrays are never reallocated inside the loop, which would
-    # cost reference counting on every candidate.
+def _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, pa, pb):
+    """Each close pair once, from a half stencil of cells (the cell and four forward
+    neighbours), oriented lower id first. Fills pa, pb up to their size and returns the
+    number of pairs (the caller retries if it is larger); the arrays are never
+    reallocated inside the loop, which would cost reference counting per candidate."""
     L = prm[P_L]
     cs = prm[P_CELL]
-    key = order_keys(C, ids, n_tot, prm)
-    order = np.argsort(key)
-    ncx, ncy, cell, start, items = _cell_grid(C, n_tot, L, xo, width, periodic, cs)
-    offs = _x_offsets(ncx, periodic)
+    ncx = max(1, int(width / cs))
+    if periodic and ncx < 3:
+        ncx = 1  # one column: the minimum image finds pairs across the seam
+    ncx, ncy, cell, start, items = _cell_grid(C, n_tot, L, xo, width, periodic, cs, ncx)
     sx = np.empty(n_tot)
     sy = np.empty(n_tot)
     sr = np.empty(n_tot)
-    sid = np.empty(n_tot, np.int64)
     for p in range(n_tot):
         i = items[p]
         sx[p] = C[i, XREF]
         sy[p] = C[i, YREF]
-        sr[p] = G[i, R]
-        sid[p] = ids[i]
-    maxocc = 0
-    for c in range(ncx * ncy):
-        maxocc = max(maxocc, start[c + 1] - start[c])
-    cand = np.empty(9 * maxocc + 1, np.int64)
-    cid = np.empty(9 * maxocc + 1, np.int64)
+        sr[p] = G[i, R] + skin
     cap = pa.size
     npair = 0
-    for o in range(n_tot):
-        i = order[o]
-        ci = cell[i]
-        cy = ci // ncx
-        cx = ci - cy * ncx
-        xi = C[i, XREF]
-        yi = C[i, YREF]
-        ri = G[i, R] + skin
-        idi = ids[i]
-        ghost_i = i >= n_own
-        nc = 0
-        for dcy in range(-1, 2):
-            ny = cy + dcy
-            if ny < 0 or ny >= ncy:
-                continue
-            for dcx in offs:
-                nx = cx + dcx
-                if periodic:
-                    nx = nx % ncx
-                elif nx < 0 or nx >= ncx:
-                    continue
-                c = ny * ncx + nx
-                for q in range(start[c], start[c + 1]):
-                    if sid[q] <= idi:
+    # forward half of the 3x3 stencil: (0,0) itself, (1,0), (-1,1), (0,1), (1,1)
+    ox = np.array([1, -1, 0, 1])
+    oy = np.array([0, 1, 1, 1])
+    for c in range(ncx * ncy):
+        cy = c // ncx
+        cx = c - cy * ncx
+        for p in range(start[c], start[c + 1]):
+            xi = sx[p]
+            yi = sy[p]
+            ri = sr[p]
+            ghost_i = items[p] >= n_own
+            for nb in range(5):
+                if nb == 0:
+                    q0 = p + 1
+                    q1 = start[c + 1]
+                else:
+                    nx = cx + ox[nb - 1]
+                    ny = cy + oy[nb - 1]
+                    if ny >= ncy or (ncx == 1 and ox[nb - 1] != 0):
                         continue
+                    if periodic:
+                        nx = nx % ncx
+                    elif nx < 0 or nx >= ncx:
+                        continue
+                    cc = ny * ncx + nx
+                    q0 = start[cc]
+                    q1 = start[cc + 1]
+                for q in range(q0, q1):
                     dx = _seam(xi - sx[q], L)
                     dy = yi - sy[q]
-                    rc = ri + sr[q]
+                    rc = ri + sr[q] - skin
                     if dx * dx + dy * dy < rc * rc:
+                        i = items[p]
                         j = items[q]
                         if ghost_i and j >= n_own:
                             continue
-                        # insertion by partner id (a grain has a few dozen candidates)
-                        f = nc
-                        while f > 0 and cid[f - 1] > sid[q]:
-                            cand[f] = cand[f - 1]
-                            cid[f] = cid[f - 1]
-                            f -= 1
-                        cand[f] = j
-                        cid[f] = sid[q]
-                        nc += 1
-        for f in range(nc):
-            if npair < cap:
-                pa[npair] = i
-                pb[npair] = cand[f]
-            npair += 1
+                        if npair < cap:
+                            if ids[i] < ids[j]:
+                                pa[npair] = i
+                                pb[npair] = j
+                            else:
+                                pa[npair] = j
+                                pb[npair] = i
+                        npair += 1
     return npair
 
 
 @njit(cache=True)
+def _global_order(C, ids, n_tot, prm, pa, pb):
+    """Put pairs in the global order: by the (Z-order cell, id) key of their first grain,
+    then by the id of the second."""
+    key = order_keys(C, ids, n_tot, prm)
+    pos = np.empty(n_tot, np.int64)
+    ordered = True
+    for i in range(1, n_tot):
+        if key[i] < key[i - 1]:
+            ordered = False
+            break
+    if ordered:
+        # owned grains are stored in the global order already (one rank: no ghosts)
+        for i in range(n_tot):
+            pos[i] = i
+    else:
+        order = np.argsort(key)
+        for o in range(n_tot):
+            pos[order[o]] = o
+    off = np.zeros(n_tot + 1, np.int64)
+    for k in range(pa.size):
+        off[pos[pa[k]] + 1] += 1
+    for o in range(n_tot):
+        off[o + 1] += off[o]
+    fill = off[:-1].copy()
+    qa = np.empty(pa.size, np.int64)
+    qb = np.empty(pa.size, np.int64)
+    for k in range(pa.size):
+        o = pos[pa[k]]
+        e = fill[o]
+        qa[e] = pa[k]
+        qb[e] = pb[k]
+        fill[o] += 1
+    for o in range(n_tot):
+        # insertion sort of a grain's few partners by id
+        for e in range(off[o] + 1, off[o + 1]):
+            v = qb[e]
+            f = e - 1
+            while f >= off[o] and ids[qb[f]] > ids[v]:
+                qb[f + 1] = qb[f]
+                f -= 1
+            qb[f + 1] = v
+    return qa, qb
+
+
 def owned_order(C, ids, n_own, prm):
     """Permutation that puts owned grains in the global order (memory locality)."""
     return np.argsort(order_keys(C, ids, n_own, prm))

@@ -247,11 +247,11 @@ def test_crossings_both_ways_same_step():
 # ---- (b) a sliding frictional contact across the edge, before and after migration -------
 def test_sliding_contact_across_edge_keeps_history():
     rows = [
-        (1, 5.52, 5.0, +0.55, +0.2, 0.0, 0.5),   # A on rank 0, B on rank 1, overlapping,
-        (2, 6.50, 5.0, +0.45, -0.2, 0.0, 0.5),   # approaching and sliding; A crosses
+        (1, 5.75, 5.0, +0.55, +0.2, 0.0, 0.5),   # A on rank 0, B on rank 1, overlapping,
+        (2, 6.73, 5.0, +0.45, -0.2, 0.0, 0.5),   # approaching and sliding; A crosses
         (3, 6.05, 8.0, -0.3, +0.05, 1.0, 0.5),   # C above D... both on rank 1 near the edge,
         (4, 6.05, 8.98, -0.3, -0.05, 1.0, 0.5),  # spinning: they migrate together
-        (5, 5.90, 0.90, +0.4, -0.05, 0.0, 0.5),  # sliding on the bottom wall across x = 6
+        (5, 5.97, 0.85, +0.2, -0.1, 0.0, 0.5),   # pressed on the bottom wall, crossing x = 6
     ]
     ser, par = engines(rows, L12)
     w = world()
@@ -262,8 +262,9 @@ def test_sliding_contact_across_edge_keeps_history():
         sp = pair_s(par, 1, 2)
         cs = pair_s(ser, 3, 4)
         cp = pair_s(par, 3, 4)
+        wall5 = {k: v for k, v in histories(ser, False).items() if k[0] == 5}
         log.append((step, own[1], own[2], own[3], own[4], own[5], ss, cs,
-                    w.comm.allgather(sp), w.comm.allgather(cp)))
+                    w.comm.allgather(sp), w.comm.allgather(cp), wall5))
 
     owners = run_and_compare(ser, par, 150, on_step=on_step)
     # the pair (1, 2) is in sliding contact while 1 migrates
@@ -278,7 +279,6 @@ def test_sliding_contact_across_edge_keeps_history():
     assert [bits(v) for v in before[8]] == [bits(before[6])] * 2, before
     assert after[1] == 1 and after[2] == 1
     assert bits(after[8][1]) == bits(after[6]), after
-    # the slip loss shows the contact slid
     # pair (3, 4): history held only by rank 1 (both ghosts on rank 0) until they both
     # migrate to rank 0 at one build, which must bring the history along
     sc = switch_steps(owners, 3)
@@ -294,9 +294,11 @@ def test_sliding_contact_across_edge_keeps_history():
     # the grain did migrate while in contact
     s5 = switch_steps(owners, 5)
     assert s5 and s5[0][1:] == (0, 1), s5
-    wall5 = [key for key in histories(ser, False) if key[0] == 5]
+    k = s5[0][0]
+    assert log[k - 1][10] and log[k][10], "grain 5 must touch the wall as it migrates"
+    # the contacts slid (Coulomb truncation books a slip loss)
     slid = _gather_column(par, K.A_FRIC)
-    assert slid[1] > 0.0 and slid[3] > 0.0, slid
+    assert slid[1] > 0.0 and slid[3] > 0.0 and slid[5] > 0.0, slid
 
 
 def _gather_column(e, col):
@@ -307,3 +309,164 @@ def _gather_column(e, col):
     for ids, v in world().comm.allgather((g.ids[:n].copy(), g.C[:n, col].copy())):
         out.update({int(i): float(x) for i, x in zip(ids, v)})
     return out
+
+
+# ---- (c) the periodic seam between the last strip and the first -------------------------
+def test_crossings_of_the_periodic_seam():
+    rows = [
+        (1, 0.30, 3.0, -0.5, 0.0, 0.0, 0.5),     # 1 and 2 cross x = 0 = l on one step,
+        (2, 11.70, 4.5, +0.5, 0.0, 0.0, 0.5),    # both ways
+        (3, 0.25, 6.0, -0.45, +0.2, 0.0, 0.5),   # a sliding contact straddling the seam;
+        (4, 11.23, 6.0, -0.55, -0.2, 0.0, 0.5),  # 3 crosses it while they touch
+        (5, 11.80, 9.0, 0.0, 0.0, 0.0, 0.5),     # a collision through the seam
+        (6, 0.90, 9.1, -0.5, 0.0, 0.3, 0.5),
+        (7, 0.03, 0.85, -0.2, -0.1, 0.0, 0.5),   # pressed on the bottom wall at the seam
+        (8, 11.95, 11.12, +0.3, +0.05, 0.0, 0.4),  # and one on the top wall
+    ]
+    ser, par = engines(rows, L12)
+    w = world()
+    log = []
+
+    def on_step(step, own):
+        log.append((pair_s(ser, 3, 4), w.comm.allgather(pair_s(par, 3, 4)),
+                    {k: v for k, v in histories(ser, False).items() if k[0] in (7, 8)}))
+
+    owners = run_and_compare(ser, par, 200, on_step=on_step)
+    s1, s2 = switch_steps(owners, 1), switch_steps(owners, 2)
+    assert s1 and s2 and s1[0][1:] == (0, 1) and s2[0][1:] == (1, 0), (s1, s2)
+    assert s1[0][0] == s2[0][0], (s1, s2)
+    s3 = switch_steps(owners, 3)
+    assert s3 and s3[0][1:] == (0, 1), s3
+    k = s3[0][0]
+    (sb, pb, _), (sa, pa, _) = log[k - 1], log[k]
+    assert sb not in (None, 0.0) and sa not in (None, 0.0), "3 must migrate in contact"
+    assert [bits(v) for v in pb] == [bits(sb)] * 2, (sb, pb)
+    assert bits(pa[1]) == bits(sa), (sa, pa)
+    for gid, way in ((6, (0, 1)), (7, (0, 1)), (8, (1, 0))):
+        sw = switch_steps(owners, gid)
+        assert sw and sw[0][1:] == way, (gid, sw)
+        k = sw[0][0]
+        walls = [key for key in log[k][2] if key[0] == gid]
+        assert walls, f"grain {gid} must touch a wall as it crosses the seam"
+
+
+# ---- (d) a strip that empties completely and fills again --------------------------------
+def test_strip_empties_and_refills():
+    length = 8.0       # strips [0, 4) and [4, 8); halo 1.2
+    rows = [
+        # a small cluster of touching grains on rank 1 drifting in -x: it leaves rank 1
+        # for the middle of rank 0 (no grain, no ghost left on rank 1), then comes back
+        # to rank 1 through the seam
+        (1, 5.00, 5.0, -1.0, +0.02, 0.2, 0.5),
+        (2, 5.98, 5.0, -1.0, -0.02, -0.2, 0.5),
+        (3, 5.49, 5.85, -1.0, -0.03, 0.1, 0.5),
+    ]
+    ser, par = engines(rows, length)
+    counts = []
+
+    def on_step(step, own):
+        counts.append(world().comm.allgather((par.grains.n_own, par.grains.n_ghost)))
+
+    run_and_compare(ser, par, 400, on_step=on_step)
+    empty = [k for k, c in enumerate(counts) if c[1] == (0, 0)]
+    assert empty, "rank 1 must be left with no grain and no ghost"
+    assert counts[0][1][0] == 3
+    assert any(c[1][0] == 3 for c in counts[empty[-1]:]), "rank 1 must fill again"
+    # and rank 0 emptied in turn
+    assert any(c[0][0] == 0 for c in counts[empty[-1]:])
+    assert migrated(par) >= 6
+
+
+# ---- (e) too many ranks for the box ----------------------------------------------------
+def test_too_many_ranks_refused_with_largest_count():
+    # two ranks on a box of 2.0 with a cutoff 2 R_max + skin = 1.2: strips of 1.0
+    with pytest.raises(DecompositionError, match=r"at most 1 rank"):
+        StripDomain(world(), 2.0, RMAX, SKIN)
+    # the largest count named is one that works, and one more does not
+    for length, rmax, skin in ((10.0, 0.5, 0.2), (7.3, 0.9, 0.2), (25.0, 0.45, 0.3)):
+        halo = 2 * rmax + skin
+        best = max(p for p in range(1, 200) if length / p >= halo)
+        StripDomain(_fake_world(best), length, rmax, skin)
+        with pytest.raises(DecompositionError, match=rf"at most {best} ranks"):
+            StripDomain(_fake_world(best + 1), length, rmax, skin)
+        with pytest.raises(DecompositionError, match=rf"at most {best} ranks"):
+            StripDomain(_fake_world(best + 7), length, rmax, skin)
+
+
+def test_too_many_ranks_message_at_an_exact_fit():
+    """A box that fits exactly P strips of one cutoff: P works, so P is the number the
+    refusal of P + 1 must name (5.5 / 5 = 1.1 = 2 * 0.45 + 0.2 in floating point, but
+    5.5 // 1.1 = 4)."""
+    length, rmax, skin = 5.5, 0.45, 0.2
+    StripDomain(_fake_world(5), length, rmax, skin)       # accepted: strips of 1.1
+    with pytest.raises(DecompositionError, match=r"at most 5 ranks"):
+        StripDomain(_fake_world(6), length, rmax, skin)
+
+
+def _fake_world(size):
+    """A stand-in world of ``size`` ranks for the constructor's arithmetic only."""
+    return types.SimpleNamespace(size=size, rank=0, comm=None)
+
+
+# ---- (f) a grain that jumps farther than a strip between builds -------------------------
+def _jump_rows(v):
+    return [
+        (1, 2.0, 3.0, v, 0.0, 0.0, 0.5),         # on rank 0, jumps 0.7 l in one step
+        (2, 8.0, 6.0, 0.0, 0.0, 0.0, 0.5),
+        (3, 4.0, 9.0, 0.1, 0.0, 0.0, 0.5),
+    ]
+
+
+def test_jump_farther_than_a_strip_raises_on_all_ranks():
+    v = 0.7 * L12 / DT
+    ser, par = engines(_jump_rows(v), L12, mu=0.0)
+    raised = None
+    try:
+        par.advance(5)
+    except SimulationError as exc:
+        raised = str(exc)
+    verdicts = world().comm.allgather(raised)
+    assert all(verdicts), f"SimulationError must be raised on every rank: {verdicts}"
+
+
+def test_jump_farther_than_the_box_raises_on_all_ranks():
+    # 1.3 l in one step: one wrap is not enough to bring x back into [0, l)
+    v = 1.3 * L12 / DT
+    ser, par = engines(_jump_rows(v)[:1] + [(2, 8.0, 6.0, -v, 0.0, 0.0, 0.5)], L12,
+                       mu=0.0)
+    raised = None
+    try:
+        par.advance(5)
+    except SimulationError as exc:
+        raised = str(exc)
+    verdicts = world().comm.allgather(raised)
+    xs = world().comm.allgather(par.grains.G[:par.grains.n_own, K.X].tolist())
+    assert all(verdicts), f"SimulationError must be raised on every rank: {verdicts} {xs}"
+
+
+def test_lost_history_raises_on_all_ranks_as_serially():
+    """A frictional contact whose grain jumps away in one step: the serial engine stops
+    with "contact histories lost"; the same state on two ranks must stop too, on both."""
+    rows = [
+        (1, 5.52, 5.0, 0.0, 0.0, 0.0, 0.5),     # in contact across the edge,
+        (2, 6.50, 5.0, 0.0, 0.2, 0.0, 0.5),     # sliding
+        (3, 2.00, 9.0, 0.0, 0.0, 0.0, 0.5),
+    ]
+    ser, par = engines(rows, L12)
+    ser.advance(3)
+    par.advance(3)
+    assert pair_s(ser, 1, 2) not in (None, 0.0)
+    for e in (ser, par):
+        g = e.grains
+        k = np.nonzero(g.ids[:g.n_own] == 2)[0]
+        if k.size:
+            g.G[k[0], K.VX] = 0.3 * L12 / DT          # 2 leaves its partner in one step
+    with pytest.raises(SimulationError):
+        ser.advance(2)
+    raised = None
+    try:
+        par.advance(2)
+    except SimulationError as exc:
+        raised = str(exc)
+    verdicts = world().comm.allgather(raised)
+    assert all(verdicts), f"serial raised, parallel must raise on every rank: {verdicts}"
