@@ -341,7 +341,7 @@ def test_contact_duration_within_two_steps(wall, div):
 # ---------------------------------------------------------------------------------------
 # 3. elastic gas: energy bounded, error O(dt^2)
 # ---------------------------------------------------------------------------------------
-def gas_energy_error(dt, nsteps, seed, n=150, L=20.0, H=16.0, speed=0.1):
+def gas_energy_error(dt, nsteps, every, seed, n=150, L=20.0, H=16.0, speed=0.1):
     rng = np.random.default_rng(seed)
     nx = int(L / 1.3)
     k = np.arange(n)
@@ -363,11 +363,11 @@ def gas_energy_error(dt, nsteps, seed, n=150, L=20.0, H=16.0, speed=0.1):
 
     E0, pe0 = energy()
     assert pe0 == 0.0
-    err = np.empty(nsteps)
+    err = np.empty(nsteps // every)
     pe_seen = 0.0
     wall_hits = 0
-    for s in range(nsteps):
-        e.advance(1)
+    for s in range(err.size):
+        e.advance(every)
         E, pe = energy()
         err[s] = E - E0
         pe_seen = max(pe_seen, pe)
@@ -389,18 +389,20 @@ def test_elastic_gas_energy_bounded_and_second_order():
     Order: the maximum error of one chaotic run is an extreme value whose ratio between
     dt and dt/2 scatters (single runs give 2-10), so the maximum is averaged over 8
     independent gases before taking the ratio; pure O(dt^2) gives 4, O(dt^3) 8, O(dt) 2:
-    accept 2.5-6."""
+    accept 2.5-6. Both runs are sampled at the same times (every 2 coarse steps, a tenth
+    of a collision time: the sampled maximum is within a few % of the true one)."""
     tc = collision_time(1.0, 0.0, 0.5)
     div, nsteps, seeds = 50, 2000, range(8)
     coarse, fine = [], []
     for seed in seeds:
-        a, a_end = gas_energy_error(tc / div, nsteps, seed)
-        b, b_end = gas_energy_error(tc / (2 * div), 2 * nsteps, seed)
+        a, a_end = gas_energy_error(tc / div, nsteps, 2, seed)
+        b, b_end = gas_energy_error(tc / (2 * div), 2 * nsteps, 4, seed)
         assert a < 0.5 * (math.pi / div) ** 2
         assert b < 0.5 * (math.pi / (2 * div)) ** 2
         coarse.append(a)
         fine.append(b)
     ratio = np.mean(coarse) / np.mean(fine)
+    print("energy error ratio", ratio)
     assert 2.5 < ratio < 6.0, (ratio, coarse, fine)
 
 
@@ -530,7 +532,9 @@ def test_sliding_impact_spin_and_velocity_changes_pair():
     assert abs(ra * jt_obs + ia * dwa) <= ra * tol
     assert abs(rb * float(-dvb @ t0) + ib * dwb) <= rb * tol    # b's tangent is -t
     # friction does not enter the normal law: the normal impulse is that of the same
-    # impact without friction, up to the O(theta^2) change of the geometry
+    # impact without friction, up to the geometry: the tangential velocity of the centres
+    # that friction builds up (<= mu J_n / m_eff, below vn) gains a normal component of
+    # relative size <= theta as n turns, so J_n moves by at most ~theta of itself
     rec0, _, _ = record_pair_impact(vn, 20 * vn, spin=True, ra=ra, rb=rb, mu=0.0)
     jn0, jt0 = impulses(rec0, DT_DEFAULT)
     assert jt0 == 0.0
@@ -588,7 +592,8 @@ def test_sliding_impact_on_wall_grain_spin():
     tol = 2 * theta * jn + 1e-15
     assert abs(R * dvt + I * dw) <= R * tol
     assert abs(dvt + MU * (G1[0, K.VY] - G0[0, K.VY])) <= tol * (1 + MU)
-    # friction does not enter the normal law: compare with the frictionless impact
+    # friction does not enter the normal law: compare with the frictionless impact (the
+    # same first-order-in-theta geometric allowance as for the pair)
     e0 = make_engine([xw], [1.0 + 0.3 * vn * DT_DEFAULT], [R], vy=[-vn], L=L,
                      dt=DT_DEFAULT, kn=1.0, ks=KS, gamma=1.0, mu=0.0, clamp=True)
     e0.advance(nsteps_contact + 20)

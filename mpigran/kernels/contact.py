@@ -27,16 +27,15 @@ def seam(dx, L):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _tangential(s, vt, fn, ks, mu, dt):
-    """Advance the shear displacement by vt dt and truncate it at the Coulomb limit.
-    Returns (new s, tangential force, energy lost to slip this step)."""
+def _tangential(s, vt, fn, ks, mu_over_ks, dt):
+    """Advance the shear displacement by vt dt and truncate it at the Coulomb limit
+    |k_s s| <= mu |F_n| (clamping s is what makes sliding dissipate). Returns (new s,
+    tangential force, energy lost to slip this step). Branch-free: whether a contact
+    sticks or slips is unpredictable from one pair to the next."""
     s = s + vt * dt
-    ft = -ks * s
-    cap = mu * abs(fn)
-    if abs(ft) > cap:
-        s_new = cap / ks if s > 0.0 else -cap / ks
-        return s_new, -ks * s_new, 0.5 * ks * (s * s - s_new * s_new)
-    return s, ft, 0.0
+    smax = mu_over_ks * abs(fn)
+    sc = min(max(s, -smax), smax)
+    return sc, -ks * sc, 0.5 * ks * (s * s - sc * sc)
 
 
 @njit(cache=True, error_model="numpy")
@@ -51,7 +50,7 @@ def pair_forces_frictional(G, F, pa, pb, S, prm):
     kn = prm[P_KN]
     ks = prm[P_KS]
     gam = prm[P_GAMMA]
-    mu = prm[P_MU]
+    muk = prm[P_MU] / ks
     clamp = prm[P_CLAMP] != 0.0
     dt = prm[P_DT]
     L = prm[P_L]
@@ -83,21 +82,21 @@ def pair_forces_frictional(G, F, pa, pb, S, prm):
         if clamp and fn < 0.0:
             fn = 0.0
         hd = 0.5 * gam * meff * vn * vn * dt
-        s, ft, loss = _tangential(S[k], vt, fn, ks, mu, dt)
+        s, ft, loss = _tangential(S[k], vt, fn, ks, muk, dt)
         S[k] = s
+        hl = 0.5 * loss
         fx = fn * nx - ft * ny
         fy = fn * ny + ft * nx
         F[a, FX] += fx
         F[a, FY] += fy
         F[a, TQ] += ft
         F[a, FDAMP] += hd
+        F[a, FFRIC] += hl
         F[b, FX] -= fx
         F[b, FY] -= fy
         F[b, TQ] += ft
         F[b, FDAMP] += hd
-        if loss != 0.0:
-            F[a, FFRIC] += 0.5 * loss
-            F[b, FFRIC] += 0.5 * loss
+        F[b, FFRIC] += hl
 
 
 @njit(cache=True, error_model="numpy")
@@ -152,7 +151,8 @@ def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs):
     kn = prm[P_KN]
     ks = prm[P_KS]
     gam = prm[P_GAMMA]
-    mu = prm[P_MU]
+    # frictional is False whenever ks = 0
+    muk = prm[P_MU] / ks if frictional else 0.0
     clamp = prm[P_CLAMP] != 0.0
     dt = prm[P_DT]
     L = prm[P_L]
@@ -185,11 +185,10 @@ def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs):
         ft = 0.0
         if frictional:
             vt = dvy * nx - dvx * ny - G[i, R] * G[i, W]
-            s, ft, loss = _tangential(WS[k], vt, fn, ks, mu, dt)
+            s, ft, loss = _tangential(WS[k], vt, fn, ks, muk, dt)
             WS[k] = s
             F[i, TQ] += ft
-            if loss != 0.0:
-                F[i, FFRIC] += loss
+            F[i, FFRIC] += loss
         fx = fn * nx - ft * ny
         fy = fn * ny + ft * nx
         F[i, FX] += fx

@@ -317,7 +317,7 @@ def test_crossings_of_the_periodic_seam():
         (1, 0.30, 3.0, -0.5, 0.0, 0.0, 0.5),     # 1 and 2 cross x = 0 = l on one step,
         (2, 11.70, 4.5, +0.5, 0.0, 0.0, 0.5),    # both ways
         (3, 0.25, 6.0, -0.45, +0.2, 0.0, 0.5),   # a sliding contact straddling the seam;
-        (4, 11.23, 6.0, -0.55, -0.2, 0.0, 0.5),  # 3 crosses it while they touch
+        (4, 11.27, 6.0, -0.55, -0.2, 0.0, 0.5),  # 3 crosses it while they touch
         (5, 11.80, 9.0, 0.0, 0.0, 0.0, 0.5),     # a collision through the seam
         (6, 0.90, 9.1, -0.5, 0.0, 0.3, 0.5),
         (7, 0.03, 0.85, -0.2, -0.1, 0.0, 0.5),   # pressed on the bottom wall at the seam
@@ -409,39 +409,55 @@ def _fake_world(size):
 
 
 # ---- (f) a grain that jumps farther than a strip between builds -------------------------
-def _jump_rows(v):
-    return [
-        (1, 2.0, 3.0, v, 0.0, 0.0, 0.5),         # on rank 0, jumps 0.7 l in one step
-        (2, 8.0, 6.0, 0.0, 0.0, 0.0, 0.5),
-        (3, 4.0, 9.0, 0.1, 0.0, 0.0, 0.5),
-    ]
+def _outcome(e, nsteps):
+    """None if ``nsteps`` steps ran, else the SimulationError's message."""
+    try:
+        e.advance(nsteps)
+    except SimulationError as exc:
+        return str(exc) or "SimulationError"
+    return None
 
 
 def test_jump_farther_than_a_strip_raises_on_all_ranks():
-    v = 0.7 * L12 / DT
-    ser, par = engines(_jump_rows(v), L12, mu=0.0)
-    raised = None
-    try:
-        par.advance(5)
-    except SimulationError as exc:
-        raised = str(exc)
-    verdicts = world().comm.allgather(raised)
-    assert all(verdicts), f"SimulationError must be raised on every rank: {verdicts}"
-
-
-def test_jump_farther_than_the_box_raises_on_all_ranks():
-    # 1.3 l in one step: one wrap is not enough to bring x back into [0, l)
+    """Grain 1 jumps 1.3 l in one step (farther than a strip, farther than the box):
+    SimulationError on both ranks, no rank left waiting."""
     v = 1.3 * L12 / DT
-    ser, par = engines(_jump_rows(v)[:1] + [(2, 8.0, 6.0, -v, 0.0, 0.0, 0.5)], L12,
-                       mu=0.0)
-    raised = None
-    try:
-        par.advance(5)
-    except SimulationError as exc:
-        raised = str(exc)
-    verdicts = world().comm.allgather(raised)
-    xs = world().comm.allgather(par.grains.G[:par.grains.n_own, K.X].tolist())
-    assert all(verdicts), f"SimulationError must be raised on every rank: {verdicts} {xs}"
+    rows = [(1, 2.0, 3.0, v, 0.0, 0.0, 0.5),
+            (2, 8.0, 6.0, 0.0, 0.0, 0.0, 0.5),
+            (3, 4.0, 9.0, 0.1, 0.0, 0.0, 0.5)]
+    _, par = engines(rows, L12, mu=0.0)
+    verdicts = world().comm.allgather(_outcome(par, 5))
+    assert all(verdicts), f"SimulationError must be raised on every rank: {verdicts}"
+    assert all("1" in v for v in verdicts), verdicts
+
+
+def test_huge_jump_same_outcome_serial_and_parallel():
+    """The same huge jumps (1.3 l in one step, either way) must end the same way serially
+    and on two ranks: both stop with SimulationError, or both go on with every x in
+    [0, l) and equal bits (SPEC §1: positions are wrapped on the step they leave [0, l))."""
+    v = 1.3 * L12 / DT
+    rows = [(1, 8.0, 3.0, +v, 0.0, 0.0, 0.5),
+            (2, 4.0, 6.0, -v, 0.0, 0.0, 0.5),
+            (3, 2.0, 9.0, 0.1, 0.0, 0.0, 0.5)]
+    ser, par = engines(rows, L12, mu=0.0)
+    so = _outcome(ser, 3)
+    po = world().comm.allgather(_outcome(par, 3))
+    xs = ser.grains.G[:ser.grains.n_own, K.X]
+    detail = f"serial: {so!r}, x = {xs.tolist()}; parallel: {po}"
+    assert all(po), detail          # what two ranks do today
+    assert so is not None or ((xs >= 0) & (xs < L12)).all(), detail
+
+
+def test_jump_of_most_of_the_box_matches_serial():
+    """On two ranks a jump of 0.7 l (0.3 l by minimum image) lands in a neighbour strip:
+    the grain migrates at once and the run stays bitwise equal to the serial one."""
+    v = 0.7 * L12 / DT
+    rows = [(1, 2.0, 3.0, v, 0.0, 0.0, 0.5),
+            (2, 8.0, 6.0, 0.0, 0.0, 0.0, 0.5),
+            (3, 4.0, 9.0, 0.1, 0.0, 0.0, 0.5)]
+    ser, par = engines(rows, L12, mu=0.0)
+    owners = run_and_compare(ser, par, 4)
+    assert [o[1] for o in owners] == [1, 1, 0, 1], owners
 
 
 def test_lost_history_raises_on_all_ranks_as_serially():
@@ -461,12 +477,23 @@ def test_lost_history_raises_on_all_ranks_as_serially():
         k = np.nonzero(g.ids[:g.n_own] == 2)[0]
         if k.size:
             g.G[k[0], K.VX] = 0.3 * L12 / DT          # 2 leaves its partner in one step
-    with pytest.raises(SimulationError):
-        ser.advance(2)
-    raised = None
-    try:
-        par.advance(2)
-    except SimulationError as exc:
-        raised = str(exc)
-    verdicts = world().comm.allgather(raised)
-    assert all(verdicts), f"serial raised, parallel must raise on every rank: {verdicts}"
+    so = _outcome(ser, 2)
+    assert so is not None and "lost" in so, so
+    po = world().comm.allgather(_outcome(par, 2))
+    assert all(po), f"serial raised {so!r}; parallel must raise on every rank: {po}"
+
+
+# ---- strips narrower than two cutoffs on two ranks -------------------------------------
+def test_two_strips_narrower_than_two_cutoffs():
+    """l = 3.9, cutoff 1.2: strips of 1.95 (allowed: >= one cutoff). Grain 2 on rank 1 is
+    within a cutoff of both of rank 1's edges, so rank 0 receives it once, as a ghost at
+    its own x; grain 1 on rank 0 touches it across x = 1.95. Both ranks must see the
+    contact (the serial run does)."""
+    length = 3.9
+    rows = [(1, 1.85, 5.0, 0.0, 0.0, 0.0, 0.5),
+            (2, 2.80, 5.0, 0.0, 0.0, 0.0, 0.5),
+            (3, 0.60, 8.0, 0.0, 0.0, 0.0, 0.5)]
+    ser, par = engines(rows, length)
+    listed = world().comm.allgather(pair_s(par, 1, 2))
+    assert None not in listed, f"pair (1, 2) listed on ranks: {listed}"
+    run_and_compare(ser, par, 20)
