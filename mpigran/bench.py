@@ -33,13 +33,26 @@ def bench(scene, steps, warmup=50):
     e.advance(warmup)           # compiles (or loads) every kernel
     w.barrier()
     r0 = e.rebuilds
+    if e.domain is not None:
+        for k in e.domain.timers:
+            e.domain.timers[k] = 0.0 if k != "steps" else 0
     t0 = time.perf_counter()
     e.advance(steps)
     w.barrier()
-    dt = w.max(time.perf_counter() - t0)
-    if not w.root:
-        return None
-    return {"grains": sim.n_grains, "ranks": w.size, "steps": steps, "seconds": dt,
-            "particle_steps_per_s": sim.n_grains * steps / dt,
-            "rebuilds": e.rebuilds - r0, "frictional": e.frictional, "dt": e.dt,
-            "scene": scene.name}
+    mine = time.perf_counter() - t0
+    dt = w.max(mine)
+    out = {"grains": sim.n_grains, "ranks": w.size, "steps": steps, "seconds": dt,
+           "particle_steps_per_s": sim.n_grains * steps / dt,
+           "rebuilds": e.rebuilds - r0, "frictional": e.frictional, "dt": e.dt,
+           "scene": scene.name}
+    if e.domain is not None:
+        # per-step split on the slowest rank: kernels, halo refresh, rebuilds, global
+        # reductions (waiting for other ranks included), and Python overhead (the rest)
+        tm = dict(e.domain.timers)
+        parts = w.gather(tm)
+        if w.root:
+            slow = max(parts, key=lambda t: sum(v for k, v in t.items() if k != "steps"))
+            per = {k: 1e6 * v / steps for k, v in slow.items() if k != "steps"}
+            per["python"] = 1e6 * dt / steps - sum(per.values())
+            out["us_per_step"] = {k: round(v, 2) for k, v in per.items()}
+    return out if w.root else None

@@ -7,6 +7,7 @@ each strip up to date every step and migrates grains at neighbour-list rebuilds.
 """
 import os
 import sys
+import time
 
 import numpy as np
 from mpi4py import MPI
@@ -14,6 +15,7 @@ from mpi4py import MPI
 from .kernels.exact import exact_sum, exact_partials, acc_clear, acc_merge, acc_value, ACC_LEN
 from .kernels import layout as K
 from .kernels.integrate import open_step, close_step, walls_open, walls_close
+from .kernels.loop import local_forces
 from .kernels.neighbors import KEY_SHIFT
 
 
@@ -126,6 +128,8 @@ class StripDomain:
         self.send_idx = {}
         self.recv_slices = {}
         self.migrated = 0          # grains sent away, for diagnostics and tests
+        self.timers = {"compute": 0.0, "halo": 0.0, "rebuild": 0.0, "reduce": 0.0,
+                       "steps": 0}
         self.comm = world.comm
         self._wall_buf = np.zeros((self.P, 4, ACC_LEN))
 
@@ -263,22 +267,46 @@ class StripDomain:
             Wst[side, K.WFY] = acc_value(tot[2 * side + 1])
 
     def advance(self, e, nsteps):
-        """The single-rank compiled loop, step by step, with the exchanges between."""
+        """The single-rank compiled loop, step by step, with the exchanges between.
+        ``self.timers`` accumulates seconds spent in compute kernels, the halo refresh,
+        rebuilds (migration, ghosts, lists) and global reductions; what the loop costs
+        beyond them is Python overhead."""
         g, w = e.grains, e.walls
         nsteps = int(nsteps)
         if nsteps <= 0:
             return
+        tm = self.timers
+        clock = time.perf_counter
+        t0 = clock()
         d = open_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional)
         dw = walls_open(w.state, e.prm)
+        t1 = clock()
+        tm["compute"] += t1 - t0
         for k in range(nsteps):
-            if self.comm.allreduce(d, op=MPI.MAX) > e._lim2 or dw > e._lim2:
+            t0 = clock()
+            need = self.comm.allreduce(d, op=MPI.MAX) > e._lim2 or dw > e._lim2
+            t1 = clock()
+            tm["reduce"] += t1 - t0
+            if need:
                 e.rebuild()
+                t2 = clock()
+                tm["rebuild"] += t2 - t1
             else:
                 self.forward(e)
-            e.forces()
+                t2 = clock()
+                tm["halo"] += t2 - t1
+            local_forces(g.G, e.F, g.n_tot, e.pa, e.pb, e.S, e.wi, e.wk, e.WS, w.gx,
+                         w.side, w.state, e.prm, e.frictional, e.accs)
+            t3 = clock()
+            self.reduce_wall_forces(w.state, e.accs)
+            t4 = clock()
             e.step += 1
             last = k == nsteps - 1
             d = close_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional, not last, True)
             walls_close(w.state, e.prm)
             if not last:
                 dw = walls_open(w.state, e.prm)
+            t5 = clock()
+            tm["compute"] += (t3 - t2) + (t5 - t4)
+            tm["reduce"] += t4 - t3
+        tm["steps"] += nsteps

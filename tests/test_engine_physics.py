@@ -521,7 +521,8 @@ def test_sliding_impact_spin_and_velocity_changes_pair():
     assert ia * dwa == pytest.approx(-ra * jt, rel=1e-9)
     assert ib * dwb == pytest.approx(-rb * jt, rel=1e-9)
     assert dwa / dwb == pytest.approx(rb / ra, rel=1e-9)
-    # friction opposes the slip: the slip is +vt, the spins (negative) are spun up... down
+    # friction opposes the slip: the slip +vt comes from negative spins, which friction
+    # reduces in magnitude (dw > 0 for both grains)
     assert dwa > 0 and dwb > 0
     # observable impulses in the fixed frame: J_t = -mu J_n, momentum exchanged equally
     jt_obs = float(dva @ t0)

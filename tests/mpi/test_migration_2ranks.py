@@ -316,12 +316,12 @@ def test_crossings_of_the_periodic_seam():
     rows = [
         (1, 0.30, 3.0, -0.5, 0.0, 0.0, 0.5),     # 1 and 2 cross x = 0 = l on one step,
         (2, 11.70, 4.5, +0.5, 0.0, 0.0, 0.5),    # both ways
-        (3, 0.25, 6.0, -0.45, +0.2, 0.0, 0.5),   # a sliding contact straddling the seam;
-        (4, 11.27, 6.0, -0.55, -0.2, 0.0, 0.5),  # 3 crosses it while they touch
+        (3, 0.15, 6.0, -0.55, +0.2, 0.0, 0.5),   # a sliding contact straddling the seam;
+        (4, 11.17, 6.0, -0.45, -0.2, 0.0, 0.5),  # 3 crosses it while they touch
         (5, 11.80, 9.0, 0.0, 0.0, 0.0, 0.5),     # a collision through the seam
         (6, 0.90, 9.1, -0.5, 0.0, 0.3, 0.5),
         (7, 0.03, 0.85, -0.2, -0.1, 0.0, 0.5),   # pressed on the bottom wall at the seam
-        (8, 11.95, 11.12, +0.3, +0.05, 0.0, 0.4),  # and one on the top wall
+        (8, 11.75, 11.2, +0.3, +0.05, 0.0, 0.4),    # and one on the top wall
     ]
     ser, par = engines(rows, L12)
     w = world()
@@ -342,12 +342,17 @@ def test_crossings_of_the_periodic_seam():
     assert sb not in (None, 0.0) and sa not in (None, 0.0), "3 must migrate in contact"
     assert [bits(v) for v in pb] == [bits(sb)] * 2, (sb, pb)
     assert bits(pa[1]) == bits(sa), (sa, pa)
-    for gid, way in ((6, (0, 1)), (7, (0, 1)), (8, (1, 0))):
+    for gid, way in ((7, (0, 1)), (8, (1, 0))):
         sw = switch_steps(owners, gid)
         assert sw and sw[0][1:] == way, (gid, sw)
         k = sw[0][0]
         walls = [key for key in log[k][2] if key[0] == gid]
         assert walls, f"grain {gid} must touch a wall as it crosses the seam"
+    # 6 hit 5 through the seam
+    vx5 = [v for ids, v in w.comm.allgather((par.grains.ids[:par.grains.n_own].tolist(),
+                                             par.grains.G[:par.grains.n_own, K.VX].tolist()))
+           for i, v in zip(ids, v) if i == 5]
+    assert len(vx5) == 1 and vx5[0] < 0.0, vx5
 
 
 # ---- (d) a strip that empties completely and fills again --------------------------------
@@ -419,45 +424,41 @@ def _outcome(e, nsteps):
 
 
 def test_jump_farther_than_a_strip_raises_on_all_ranks():
-    """Grain 1 jumps 1.3 l in one step (farther than a strip, farther than the box):
-    SimulationError on both ranks, no rank left waiting."""
-    v = 1.3 * L12 / DT
+    """Grain 1 jumps 1.6 l in one step (farther than a strip, farther than the box), from
+    x = 2 to x = 9.2 after one wrap: SimulationError on both ranks, no rank left
+    waiting."""
+    v = 1.6 * L12 / DT
     rows = [(1, 2.0, 3.0, v, 0.0, 0.0, 0.5),
             (2, 8.0, 6.0, 0.0, 0.0, 0.0, 0.5),
             (3, 4.0, 9.0, 0.1, 0.0, 0.0, 0.5)]
     _, par = engines(rows, L12, mu=0.0)
-    verdicts = world().comm.allgather(_outcome(par, 5))
+    verdicts = world().comm.allgather(_outcome(par, 1))
     assert all(verdicts), f"SimulationError must be raised on every rank: {verdicts}"
     assert all("1" in v for v in verdicts), verdicts
 
 
-def test_huge_jump_same_outcome_serial_and_parallel():
-    """The same huge jumps (1.3 l in one step, either way) must end the same way serially
-    and on two ranks: both stop with SimulationError, or both go on with every x in
-    [0, l) and equal bits (SPEC §1: positions are wrapped on the step they leave [0, l))."""
-    v = 1.3 * L12 / DT
+@pytest.mark.parametrize("jump", [0.7, 1.3])
+def test_huge_jump_same_outcome_serial_and_parallel(jump):
+    """The same huge jumps (``jump`` l per step, either way) must end the same way
+    serially and on two ranks: both stop with SimulationError on every rank, or both go
+    on, bitwise equal, with every x in [0, l) (SPEC §1: positions are wrapped into
+    [0, l) on the step they leave it)."""
+    v = jump * L12 / DT
     rows = [(1, 8.0, 3.0, +v, 0.0, 0.0, 0.5),
             (2, 4.0, 6.0, -v, 0.0, 0.0, 0.5),
             (3, 2.0, 9.0, 0.1, 0.0, 0.0, 0.5)]
     ser, par = engines(rows, L12, mu=0.0)
-    so = _outcome(ser, 3)
-    po = world().comm.allgather(_outcome(par, 3))
-    xs = ser.grains.G[:ser.grains.n_own, K.X]
-    detail = f"serial: {so!r}, x = {xs.tolist()}; parallel: {po}"
-    assert all(po), detail          # what two ranks do today
-    assert so is not None or ((xs >= 0) & (xs < L12)).all(), detail
-
-
-def test_jump_of_most_of_the_box_matches_serial():
-    """On two ranks a jump of 0.7 l (0.3 l by minimum image) lands in a neighbour strip:
-    the grain migrates at once and the run stays bitwise equal to the serial one."""
-    v = 0.7 * L12 / DT
-    rows = [(1, 2.0, 3.0, v, 0.0, 0.0, 0.5),
-            (2, 8.0, 6.0, 0.0, 0.0, 0.0, 0.5),
-            (3, 4.0, 9.0, 0.1, 0.0, 0.0, 0.5)]
-    ser, par = engines(rows, L12, mu=0.0)
-    owners = run_and_compare(ser, par, 4)
-    assert [o[1] for o in owners] == [1, 1, 0, 1], owners
+    for step in range(1, 4):
+        so = _outcome(ser, 1)
+        po = world().comm.allgather(_outcome(par, 1))
+        xs = ser.grains.G[:ser.grains.n_own, K.X]
+        detail = f"step {step}: serial {so!r}, x = {xs.tolist()}; parallel {po}"
+        assert (so is None) == (po[0] is None) == (po[1] is None), detail
+        if so is not None:
+            return
+        assert ((xs >= 0) & (xs < L12)).all(), detail
+        probs = compare(ser, par, step)
+        agree(not probs, "; ".join(probs[:4]))
 
 
 def test_lost_history_raises_on_all_ranks_as_serially():

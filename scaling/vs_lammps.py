@@ -1,0 +1,99 @@
+"""mpigran beside LAMMPS on the same compacted states, in one sitting.
+
+For each saved state of ../shared/bench (c24: 576 grains, c100: 10^4, c316: ~10^5) and
+each rank count, run LAMMPS's `bench.sh --data` (gran/hooke/history, the same shear) and
+`mpigran bench` on the same state, alternating, several times; report the best and the
+median free-grain steps per second of each and their ratio. The machine is shared and
+noisy: only ratios measured side by side count.
+
+    python scaling/vs_lammps.py --states c24 c100 c316 --ranks 1 2 --repeat 3 \
+        --out docs/bench_vs_lammps.md
+
+Needs `apt-get install -y lammps` (bench.sh uses mpirun.openmpi for LAMMPS; mpigran uses
+the mpiexec beside this Python).
+"""
+import argparse
+import gzip
+import json
+import os
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+SHARED = os.path.join(os.path.dirname(ROOT), "shared", "bench")
+MPIEXEC = os.path.join(os.path.dirname(sys.executable), "mpiexec")
+STEPS = {"c24": 20000, "c100": 5000, "c316": 1000}
+
+
+def lammps(data, ranks, steps, mu):
+    env = {**os.environ, "MU": str(mu)}
+    out = subprocess.run(["bash", os.path.join(SHARED, "bench.sh"), "--data", data, str(ranks),
+                          str(steps)], capture_output=True, text=True, env=env, check=True)
+    m = re.search(r"free_steps_per_s=(\d+)", out.stdout)
+    return float(m.group(1))
+
+
+def mpigran(state, ranks, steps, mu):
+    scene = os.path.join(ROOT, "jobs", "bench", f"{state}_shear.toml")
+    cmd = [sys.executable, "-m", "mpigran", "bench", scene, "--steps", str(steps), "--json",
+           "--set", f"contact.mu={mu}"]
+    if ranks > 1:
+        cmd = [MPIEXEC, "-n", str(ranks)] + cmd
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--states", nargs="+", default=["c24", "c100", "c316"])
+    ap.add_argument("--ranks", nargs="+", type=int, default=[1, 2])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--mu", type=float, default=0.5)
+    ap.add_argument("--out")
+    a = ap.parse_args()
+    if shutil.which("lmp") is None:
+        sys.exit("LAMMPS not found: apt-get install -y lammps")
+    tmp = tempfile.mkdtemp()
+    rows = []
+    for st in a.states:
+        data = os.path.join(tmp, f"{st}.data")
+        with gzip.open(os.path.join(SHARED, f"{st}.data.gz"), "rb") as f, open(data, "wb") as g:
+            shutil.copyfileobj(f, g)
+        for p in a.ranks:
+            lr, mr, extra = [], [], None
+            for _ in range(a.repeat):
+                lr.append(lammps(data, p, STEPS[st], a.mu))
+                res = mpigran(st, p, STEPS[st], a.mu)
+                mr.append(res["particle_steps_per_s"])
+                extra = res
+            row = {"state": st, "grains": extra["grains"], "ranks": p, "steps": STEPS[st],
+                   "lammps_best": max(lr), "lammps_median": statistics.median(lr),
+                   "mpigran_best": max(mr), "mpigran_median": statistics.median(mr),
+                   "us_per_step": extra.get("us_per_step")}
+            row["ratio_best"] = row["mpigran_best"] / row["lammps_best"]
+            row["ratio_median"] = row["mpigran_median"] / row["lammps_median"]
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    lines = [f"mu = {a.mu}, free-grain steps per second (M/s), best and median of {a.repeat} "
+             "alternating runs", "",
+             "| state | grains | ranks | LAMMPS best | mpigran best | ratio | LAMMPS median "
+             "| mpigran median | ratio |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['state']} | {r['grains']} | {r['ranks']} | {r['lammps_best']/1e6:.2f} "
+                     f"| {r['mpigran_best']/1e6:.2f} | {r['ratio_best']:.2f} "
+                     f"| {r['lammps_median']/1e6:.2f} | {r['mpigran_median']/1e6:.2f} "
+                     f"| {r['ratio_median']:.2f} |")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if a.out:
+        with open(a.out, "w") as f:
+            f.write(text)
+
+
+if __name__ == "__main__":
+    main()
