@@ -12,7 +12,7 @@ import time
 import numpy as np
 from mpi4py import MPI
 
-from .kernels.exact import exact_sum, exact_partials, acc_clear, acc_merge, acc_value, ACC_LEN
+from .kernels.exact import exact_sum, exact_partials, fix_merge, fix_value, FIX_LEN
 from .kernels import layout as K
 from .kernels.integrate import open_step, close_step, walls_open, walls_close
 from .kernels.loop import local_forces
@@ -131,7 +131,7 @@ class StripDomain:
         self.timers = {"compute": 0.0, "halo": 0.0, "rebuild": 0.0, "reduce": 0.0,
                        "steps": 0}
         self.comm = world.comm
-        self._wall_buf = np.zeros((self.P, 4, ACC_LEN))
+        self._wall_buf = np.zeros((self.P, 4, FIX_LEN), np.int64)
 
     # ---- layout ----------------------------------------------------------------------
     def owner(self, x):
@@ -255,16 +255,16 @@ class StripDomain:
         _M.Request.Waitall(reqs)
 
     def reduce_wall_forces(self, Wst, accs):
-        """Global wall forces from every rank's exact partials: correctly rounded, so
-        the walls move identically on every rank and for any rank count."""
-        self.comm.Allgather(np.ascontiguousarray(accs), self._wall_buf)
-        tot = np.zeros((4, ACC_LEN))
+        """Global wall forces from every rank's fixed-point accumulators: integer sums,
+        so the walls move identically on every rank and for any rank count."""
+        self.comm.Allgather(accs, self._wall_buf)
+        tot = np.zeros((4, FIX_LEN), np.int64)
         for r in range(self.P):
             for a in range(4):
-                acc_merge(tot[a], self._wall_buf[r, a])
+                fix_merge(tot[a], self._wall_buf[r, a])
         for side in range(Wst.shape[0]):
-            Wst[side, K.WFX] = acc_value(tot[2 * side])
-            Wst[side, K.WFY] = acc_value(tot[2 * side + 1])
+            Wst[side, K.WFX] = fix_value(tot[2 * side])
+            Wst[side, K.WFY] = fix_value(tot[2 * side + 1])
 
     def advance(self, e, nsteps):
         """The single-rank compiled loop, step by step, with the exchanges between.

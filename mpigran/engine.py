@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from .kernels import layout as K
-from .kernels.exact import ACC_LEN
+from .kernels.exact import FIX_LEN
 from .kernels.loop import advance as _advance, local_forces, set_wall_forces, REBUILD
 from .kernels.integrate import close_step
 from .kernels.contact import affine_shear as _affine_shear
@@ -79,7 +79,7 @@ class Engine:
         self.prm = prm
         # a frictionless scene carries no spin and no history
         self.frictional = bool(mu > 0.0 and ks > 0.0)
-        self.accs = np.zeros((4, ACC_LEN))
+        self.accs = np.zeros((4, FIX_LEN), np.int64)
         self.step = 0
         self.rebuilds = 0
         self._lim2 = (0.5 * skin) ** 2

@@ -13,7 +13,7 @@ from numba import njit
 from .layout import (X, Y, VX, VY, W, R, IM, FX, FY, TQ, FDAMP, FFRIC, FOPEN,
                      WY, WVX, WVY, WOFF, P_KN, P_KS, P_GAMMA, P_MU, P_CLAMP,
                      P_DT, P_L, P_WALLR)
-from .exact import acc_add
+from .exact import fix_add
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -146,8 +146,9 @@ def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs):
     """Contacts of free grains with wall grains (glued, not rotating, m_eff = m_i), after
     all free pairs, in grain order and wall-id order within a grain.
 
-    ``accs[2*side]``, ``accs[2*side+1]``: exact accumulators of the x and y force of the
-    grains on that wall (the reaction of the force on the grains)."""
+    ``accs[2*side]``, ``accs[2*side+1]``: order-independent fixed-point accumulators
+    (``exact.fix_add``) of the x and y force of the grains on that wall (the reaction of
+    the force on the grains)."""
     kn = prm[P_KN]
     ks = prm[P_KS]
     gam = prm[P_GAMMA]
@@ -193,8 +194,8 @@ def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs):
         fy = fn * ny + ft * nx
         F[i, FX] += fx
         F[i, FY] += fy
-        acc_add(accs[2 * side], -fx)
-        acc_add(accs[2 * side + 1], -fy)
+        fix_add(accs[2 * side], -fx)
+        fix_add(accs[2 * side + 1], -fy)
 
 
 @njit(cache=True, error_model="numpy")

@@ -91,3 +91,63 @@ def exact_partials(a):
     for x in a:
         acc_add(acc, x)
     return acc[1:1 + int(acc[0])].copy()
+
+
+# ---- a two-word fixed-point accumulator, for the wall forces summed every step -------
+#
+# A term's magnitude is split into h = floor(|v| 2^16) (an int64 while |v| < 2^46) and
+# the exact rest r in [0, 2^-16), kept as round(r 2^78) <= 2^62; both are added with the
+# term's sign, and lo is kept in [0, 2^62) by carrying into hi (2^62 units of lo are
+# one unit of hi). Integer addition is associative, so the total is the same
+# whatever the order and the grouping of the terms (across ranks too); it is exact up to
+# the 2^-78 ~ 3e-24 quantum of lo. Cheaper than Shewchuk's partials for the few hundred
+# wall contacts of every step. Layout: int64[3] = (hi, lo, bad), ``bad`` counting
+# non-finite or out-of-range terms (the value is then NaN).
+
+FIX_HI = 2.0 ** 16
+FIX_LO = 2.0 ** 78
+FIX_CARRY = np.int64(1) << np.int64(62)
+FIX_LIMIT = 2.0 ** 46
+FIX_LEN = 3
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def fix_add(acc, v):
+    if not (abs(v) < FIX_LIMIT):
+        acc[2] += 1
+        return
+    a = abs(v)
+    h = np.floor(a * FIX_HI)
+    # exact: h 2^-16 lies within 2^-16 below a, in a's binade (Sterbenz), or is 0
+    r = a - h / FIX_HI
+    lo = np.int64(np.rint(r * FIX_LO))
+    if v < 0.0:
+        acc[0] -= np.int64(h)
+        acc[1] -= lo
+        if acc[1] < 0:
+            acc[1] += FIX_CARRY
+            acc[0] -= 1
+    else:
+        acc[0] += np.int64(h)
+        acc[1] += lo
+        if acc[1] >= FIX_CARRY:
+            acc[1] -= FIX_CARRY
+            acc[0] += 1
+
+
+@njit(cache=True)
+def fix_merge(acc, other):
+    acc[0] += other[0]
+    acc[2] += other[2]
+    acc[1] += other[1] - FIX_CARRY   # both < 2^62: no overflow on the way
+    if acc[1] >= 0:
+        acc[0] += 1
+    else:
+        acc[1] += FIX_CARRY
+
+
+@njit(cache=True)
+def fix_value(acc):
+    if acc[2] != 0:
+        return np.nan
+    return acc[0] / FIX_HI + acc[1] / FIX_LO

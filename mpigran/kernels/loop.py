@@ -7,7 +7,7 @@ from numba import njit
 
 from .layout import WFX, WFY
 from .contact import clear_forces, pair_forces_frictional, pair_forces_frictionless, wall_forces
-from .exact import acc_clear, acc_value
+from .exact import fix_value
 from .integrate import close_step, open_step, walls_open, walls_close
 
 DONE, REBUILD = 0, 1
@@ -15,23 +15,24 @@ DONE, REBUILD = 0, 1
 
 @njit(cache=True)
 def local_forces(G, F, n_tot, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs):
-    """Pair and wall-contact forces of this rank; leaves the partials of the wall totals
-    in ``accs``."""
+    """Pair and wall-contact forces of this rank; leaves the wall totals of this rank in
+    the fixed-point accumulators ``accs``."""
     clear_forces(F, n_tot)
     if frictional:
         pair_forces_frictional(G, F, pa, pb, S, prm)
     else:
         pair_forces_frictionless(G, F, pa, pb, prm)
     for a in range(accs.shape[0]):
-        acc_clear(accs[a])
+        for c in range(accs.shape[1]):
+            accs[a, c] = 0
     wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs)
 
 
 @njit(cache=True)
 def set_wall_forces(Wst, accs):
     for side in range(Wst.shape[0]):
-        Wst[side, WFX] = acc_value(accs[2 * side])
-        Wst[side, WFY] = acc_value(accs[2 * side + 1])
+        Wst[side, WFX] = fix_value(accs[2 * side])
+        Wst[side, WFY] = fix_value(accs[2 * side + 1])
 
 
 @njit(cache=True)
