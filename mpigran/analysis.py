@@ -850,15 +850,29 @@ def fig_static(rows, fits, out_dir, notes):
 
 # ---------------------------------------------------------------------------- Fig 3
 
+STEADY_FROM = 0.5   # the steady state is the second half of a shear stage (as its results)
+
+
+def _steady(mask):
+    """The rows of the second half of a stage (mask of the stage's rows)."""
+    idx = np.flatnonzero(mask)
+    keep = np.zeros_like(mask)
+    keep[idx[int(idx.size * STEADY_FROM):]] = True
+    return keep
+
+
 def cvbc_spectra(runs):
-    """{run path: SpectrumFit of sigma over the shear stage}."""
+    """{run path: SpectrumFit of sigma over the steady part of the CVBC stage}."""
     out = {}
     for r in runs:
         if "shear_cvbc" not in r.kinds:
             continue
         mask, _, _ = _shear_rows(r, "shear_cvbc")
         s = r.series
-        if mask is None or mask.sum() < 64:
+        if mask is None:
+            continue
+        mask = _steady(mask)
+        if mask.sum() < 64:
             continue
         t = s["time"][mask]
         dt = float(np.median(np.diff(t)))
@@ -895,18 +909,23 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
             lab = f"v = {row['velocity']:g}, seed {row['seed']}"
             aZ.plot(s["strain"][mask], s["Z"][mask], lw=0.6, color=col, label=lab)
             aS.plot(s["strain"][mask], s["sigma"][mask], lw=0.6, color=col, label=lab)
+            st = s["strain"][_steady(mask)]
+            if st.size:
+                for ax in (aZ, aS):
+                    ax.axvspan(st[0], st[-1], color="0.9", zorder=0)
             sp = spectra.get(row["path"])
             if sp is not None:
                 aP.loglog(sp.f, sp.psd, lw=0.6, color=col, alpha=0.8, label=lab)
                 fb = np.geomspace(*sp.band, 20)
-                aP.loglog(fb, sp.line(fb) * 3, "--", color="tab:red", lw=1.2,
-                          label=f"eta = {sp.eta:.2f} ± {sp.eta_err:.2f}")
+                aP.loglog(fb, sp.line(fb), "--", color="tab:red", lw=1.4,
+                          label=f"fit: eta = {sp.eta:.2f} ± {sp.eta_err:.2f}")
         aZ.set_ylabel("Z")
         aS.set_ylabel("sigma (shear stress on top wall)")
         aP.set_ylabel("P_sigma(f)")
         aZ.set_title(f"nu = {n:.3f}: coordination number", fontsize=9)
         aS.set_title(f"nu = {n:.3f}: shear stress", fontsize=9)
-        aP.set_title(f"nu = {n:.3f}: stress power spectrum (fit band dashed)", fontsize=9)
+        aP.set_title(f"nu = {n:.3f}: spectrum of sigma in the shaded steady part",
+                     fontsize=9)
         for ax in (aZ, aS):
             ax.set_xlabel("strain")
             ax.grid(alpha=0.3)
@@ -937,7 +956,8 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
     else:
         notes.append("Fig. 3: one shear velocity per solid fraction, so no mean-stress "
                      "against velocity panel.")
-    fig.suptitle("CVBC shear (h fixed, top wall at velocity v)", fontsize=10)
+    fig.suptitle("CVBC shear (h fixed, top wall at velocity v); shaded: steady part "
+                 "(second half) used for means and spectra", fontsize=10)
     fig.tight_layout()
     return _save(fig, Path(out_dir) / "fig3_cvbc.png")
 
@@ -1061,8 +1081,9 @@ def report(dirs, out_dir, n_boot=100):
         figures.append(p)
         md += ["## Fig. 3 — CVBC shear", "", f"![fig3]({os.path.basename(p)})", "",
                "Means over the second half of the shear stage (± std of the series; sem "
-               "by block averaging). eta: slope of the Welch spectrum of sigma over the "
-               "band shown (paper: ~0 below nu_c, ~-2 above).", ""]
+               "by block averaging). eta: log-log slope of the Welch spectrum of sigma "
+               "over that same half, fitted in the band given (paper: ~0 below nu_c, "
+               "~-2 above).", ""]
         md.append(_md_table(
             ["run", "mu", "nu", "v", "strain", "<Z> ± std", "<sigma> ± sem", "<N> ± sem",
              "eta ± err", "band (1/t0)"],

@@ -148,11 +148,22 @@ class Engine:
             w.state[:, K.WOFFREF] = w.state[:, K.WOFF]
         if self.domain is not None:
             history = self.domain.migrate(self, history)
-        g.permute_owned(owned_order(g.C, g.ids, g.n_own, self.prm))
+        perm = owned_order(g.C, g.ids, g.n_own, self.prm)
+        g.permute_owned(perm)
+        if self.F.shape[0] < g.ids.size:
+            F = np.zeros((g.ids.size, K.NF))
+            F[:self.F.shape[0]] = self.F
+            self.F = F
+        # forces stay with their grains (they matter when a rebuild is asked for between
+        # two advances on one rank; inside ``advance`` a rebuild is always followed by new
+        # forces, and after migration only ``prime`` can tell a newcomer's force)
+        self.F[:g.n_own] = self.F[perm]
         if self.domain is not None:
             self.domain.borders(self)
         if self.F.shape[0] < g.ids.size:
-            self.F = np.zeros((g.ids.size, K.NF))
+            F = np.zeros((g.ids.size, K.NF))
+            F[:self.F.shape[0]] = self.F
+            self.F = F
         xo, width, periodic = self._strip_geometry()
         self.pa, self.pb = find_pairs(g.G, g.C, g.ids, g.n_own, g.n_tot, self.prm, self.skin,
                                       xo, width, periodic)
@@ -172,18 +183,20 @@ class Engine:
         self.rebuilds += 1
 
     # ---- stepping ------------------------------------------------------------------
-    def forces(self):
+    def forces(self, advance_history=True):
         g, w = self.grains, self.walls
         local_forces(g.G, self.F, g.n_tot, self.pa, self.pb, self.S, self.wi, self.wk,
-                     self.WS, w.gx, w.side, w.state, self.prm, self.frictional, self.accs)
+                     self.WS, w.gx, w.side, w.state, self.prm, self.frictional, self.accs,
+                     advance_history)
         if self.domain is None:
             set_wall_forces(w.state, self.accs)
         else:
             self.domain.reduce_wall_forces(w.state, self.accs)
 
     def prime(self):
-        """Forces and torques for the current positions, without moving anything."""
-        self.forces()
+        """Forces and torques of the current state, without moving anything and without
+        advancing the shear histories."""
+        self.forces(advance_history=False)
         g = self.grains
         close_step(g.G, self.F, g.C, g.n_own, self.prm, self.frictional, False, False)
 

@@ -61,7 +61,7 @@ def wall_centres(e):
     return w.gx + w.state[w.side, K.WOFF], w.state[w.side, K.WY].copy()
 
 
-@njit(cache=False)
+@njit(cache=True)
 def _brute_pairs(x, y, r, L):
     """All overlapping pairs (i < j), minimum image in x: O(N^2), no list, no cells."""
     n = x.size
@@ -83,7 +83,7 @@ def _brute_pairs(x, y, r, L):
     return out[:m].copy()
 
 
-@njit(cache=False)
+@njit(cache=True)
 def _brute_wall(x, y, r, wx, wy, rw, L):
     """All overlapping (grain index, wall grain index) contacts, keyed i * 2^32 + k."""
     n = x.size
@@ -105,9 +105,13 @@ def _brute_wall(x, y, r, wx, wy, rw, L):
     return out[:m].copy()
 
 
-@njit(cache=False)
+def brute_contacts(G, L):
+    """Keys (lo id * 2^32 + hi id) of all overlapping pairs; G sorted by id."""
+    return _brute_pairs(G[:, K.X].copy(), G[:, K.Y].copy(), G[:, K.R].copy(), L)
+
+
+@njit(cache=True)
 def _elastic_energy(x, y, r, wx, wy, rw, L, kn):
-    """0.5 kn delta^2 summed over every grain-grain and grain-wall contact (brute force)."""
     n = x.size
     e = 0.0
     for i in range(n):
@@ -132,9 +136,11 @@ def _elastic_energy(x, y, r, wx, wy, rw, L, kn):
     return e
 
 
-def brute_contacts(G, L):
-    """Keys (lo id * 2^32 + hi id) of all overlapping pairs; G sorted by id."""
-    return _brute_pairs(G[:, K.X].copy(), G[:, K.Y].copy(), G[:, K.R].copy(), L)
+def elastic_energy(G, L, walls_xy, rw, kn):
+    """0.5 kn delta^2 over every grain-grain and grain-wall contact (brute force)."""
+    wx, wy = walls_xy
+    return _elastic_energy(G[:, K.X].copy(), G[:, K.Y].copy(), G[:, K.R].copy(), wx, wy,
+                           rw, L, kn)
 
 
 def force_scale(G, L, walls_xy, rw, kn, gamma, mu):
@@ -201,10 +207,11 @@ def first_order_bias(dt, w02, gamma):
 
 KN, GAMMA = 1.0, 1.0
 V0, GAP0 = 0.1, 0.02
-# The restitution of one impact is a sawtooth in the impact phase with one jump (the
-# step at which the contact is first seen; about 5 % at t_col/50, shrinking with dt). An
-# average over N equally spaced phases (midpoint rule) is off the true phase average by
-# at most jump / (2 N): 0.04 % for N = 64 at t_col/50, small against the 1.6 % bias.
+# The restitution of one impact is a sawtooth in the impact phase with one jump (where
+# the number of contact steps changes: about 5 % for a pair and 7 % against a wall at
+# t_col/50, proportional to dt). An average over N equally spaced phases (midpoint rule)
+# is off the true phase average by at most jump / (2 N): 0.04 % (pair) and 0.06 % (wall)
+# for N = 64 at t_col/50, small against the 1.6 % and 4.3 % biases.
 NPHASE = 64
 
 
@@ -355,10 +362,8 @@ def gas_energy_error(dt, nsteps, every, seed, n=150, L=20.0, H=16.0, speed=0.1):
 
     def energy():
         G = e.grains.G[:e.grains.n_own]
-        wx, wy = wall_centres(e)
         ke = 0.5 * np.sum((G[:, K.VX] ** 2 + G[:, K.VY] ** 2) / G[:, K.IM])
-        pe = _elastic_energy(G[:, K.X].copy(), G[:, K.Y].copy(), G[:, K.R].copy(), wx, wy,
-                             rw, L, 1.0)
+        pe = elastic_energy(G, L, wall_centres(e), rw, 1.0)
         return ke + pe, pe
 
     E0, pe0 = energy()
@@ -690,9 +695,10 @@ def test_momentum_change_equals_wall_impulse():
         impulse += 0.5 * dt * (fw_prev + fw)
         fw_prev = fw
         tol_f, tol_p = step_rounding(G, F, L, wall_centres(e), rw, dt, MU)
-        # the wall sums are correctly rounded (eps/2 |WF| each); adding to the running
-        # impulse rounds to eps |impulse|
-        budget += tol_p + dt * EPS * np.abs(fw) + EPS * np.abs(impulse)
+        # each wall total is an exact (order-independent) sum rounded to a double, off
+        # by about eps/2 |WF|, and adding the two and the running impulse rounds again
+        wf = np.abs(e.walls.state[:, [K.WFX, K.WFY]]).sum(axis=0)
+        budget += tol_p + 2 * dt * EPS * wf + EPS * np.abs(impulse)
         wall_scale += dt * np.abs(fw).sum()
         p = np.sum(G[:, [K.VX, K.VY]] / G[:, [K.IM]], axis=0)
         assert np.all(np.abs(p - p0 - impulse) <= budget), (s, p - p0 - impulse, budget)

@@ -46,7 +46,9 @@ def clear_forces(F, n):
 
 
 @njit(cache=True, error_model="numpy")
-def pair_forces_frictional(G, F, pa, pb, S, prm):
+def pair_forces_frictional(G, F, pa, pb, S, prm, advance_history=True):
+    """``advance_history=False`` evaluates the forces of the current state without
+    touching the shear histories (the start of a run, as LAMMPS's setup does)."""
     kn = prm[P_KN]
     ks = prm[P_KS]
     gam = prm[P_GAMMA]
@@ -63,7 +65,7 @@ def pair_forces_frictional(G, F, pa, pb, S, prm):
         d2 = dx * dx + dy * dy
         if d2 >= rs * rs:
             s = S[k]
-            if s != 0.0:
+            if s != 0.0 and advance_history:
                 e = 0.25 * ks * s * s
                 F[a, FOPEN] += e
                 F[b, FOPEN] += e
@@ -82,8 +84,9 @@ def pair_forces_frictional(G, F, pa, pb, S, prm):
         if clamp and fn < 0.0:
             fn = 0.0
         hd = 0.5 * gam * meff * vn * vn * dt
-        s, ft, loss = _tangential(S[k], vt, fn, ks, muk, dt)
-        S[k] = s
+        s, ft, loss = _tangential(S[k], vt, fn, ks, muk, dt if advance_history else 0.0)
+        if advance_history:
+            S[k] = s
         hl = 0.5 * loss
         fx = fn * nx - ft * ny
         fy = fn * ny + ft * nx
@@ -142,7 +145,8 @@ def wall_grain_dx(xi, wgx_j, woff, L):
 
 
 @njit(cache=True, error_model="numpy")
-def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs):
+def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs,
+                advance_history=True):
     """Contacts of free grains with wall grains (glued, not rotating, m_eff = m_i), after
     all free pairs, in grain order and wall-id order within a grain.
 
@@ -168,7 +172,7 @@ def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs):
         d2 = dx * dx + dy * dy
         if d2 >= rs * rs:
             s = WS[k]
-            if s != 0.0:
+            if s != 0.0 and advance_history:
                 F[i, FOPEN] += 0.5 * ks * s * s
                 WS[k] = 0.0
             continue
@@ -186,8 +190,9 @@ def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs):
         ft = 0.0
         if frictional:
             vt = dvy * nx - dvx * ny - G[i, R] * G[i, W]
-            s, ft, loss = _tangential(WS[k], vt, fn, ks, muk, dt)
-            WS[k] = s
+            s, ft, loss = _tangential(WS[k], vt, fn, ks, muk, dt if advance_history else 0.0)
+            if advance_history:
+                WS[k] = s
             F[i, TQ] += ft
             F[i, FFRIC] += loss
         fx = fn * nx - ft * ny

@@ -14,18 +14,19 @@ DONE, REBUILD = 0, 1
 
 
 @njit(cache=True)
-def local_forces(G, F, n_tot, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs):
+def local_forces(G, F, n_tot, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs,
+                 advance_history=True):
     """Pair and wall-contact forces of this rank; leaves the wall totals of this rank in
     the fixed-point accumulators ``accs``."""
     clear_forces(F, n_tot)
     if frictional:
-        pair_forces_frictional(G, F, pa, pb, S, prm)
+        pair_forces_frictional(G, F, pa, pb, S, prm, advance_history)
     else:
         pair_forces_frictionless(G, F, pa, pb, prm)
     for a in range(accs.shape[0]):
         for c in range(accs.shape[1]):
             accs[a, c] = 0
-    wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs)
+    wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs, advance_history)
 
 
 @njit(cache=True)
