@@ -162,11 +162,21 @@ def load_runs(dirs, warn=None):
 
 # ============================================================================ static
 
+Z_VARIANTS = {
+    "Z": "Z at the end of relax (SPEC §7)",
+    "Z_step": "Z after the step strain's relaxation",
+    "Z_nr": "Z_nr (rattlers removed), end of relax",
+}
+
+
 def static_table(runs):
-    """Per static run: mu, count, seed, nu, Z, Z_nr, N, G, converged (one row each).
+    """Per static run: mu, count, size, seed, nu, Z, Z_nr, N, G, Z_step, converged.
 
     Z, Z_nr and N are the relaxed state's (SPEC §7: read at the end of relax), N the mean
-    of the top and bottom walls; G is the step strain's (nan when the run has none)."""
+    of the top and bottom walls; G is the step strain's (nan when the run has none) and
+    Z_step the coordination at the end of the step strain's own relaxation: in loose
+    packings the relax stage can end with many contacts of vanishing overlap that the
+    small kick of the step opens (see the report notes)."""
     rows = []
     for r in runs:
         if "static" not in r.kinds:
@@ -183,6 +193,7 @@ def static_table(runs):
             "Z": float(src.get("Z", np.nan)), "Z_nr": float(src.get("Z_nr", np.nan)),
             "N": float(np.nanmean([n_top, n_bot])),
             "G": float(ss.get("G", np.nan)) if ss else np.nan,
+            "Z_step": float(ss.get("Z", np.nan)) if ss else np.nan,
             "converged": bool(src.get("converged", True)) and
                          bool(ss.get("converged", True) if ss else True),
         })
@@ -314,11 +325,19 @@ def _rss_jump(nu, Z, w, grid, alphas):
 def _grid_search(rss_fn, nu, Z, w, lo, hi):
     """Global minimum over (nu_c, alpha): a coarse grid, then a fine one around it."""
     step = 2.5e-3
-    grid = np.arange(lo, hi, step) if hi > lo else np.array([lo])
+    u = np.unique(nu)
+
+    def off_data(g):
+        # nu_c exactly at a sampled nu would make that point's side a rounding accident
+        return g[np.abs(g[:, None] - u[None, :]).min(axis=1) > 1e-7] if g.size > 1 else g
+
+    grid = off_data(np.arange(lo, hi, step) + 0.5 * step if hi > lo + step else
+                    np.array([lo]))
     rss, lin = rss_fn(nu, Z, w, grid, _ALPHA_COARSE)
     ic, ia = np.unravel_index(np.argmin(rss), rss.shape)
     a0 = _ALPHA_COARSE[ia]
-    g2 = np.arange(max(lo, grid[ic] - 2 * step), min(hi, grid[ic] + 2 * step) + 1e-12, 1e-4)
+    g2 = off_data(np.arange(max(lo, grid[ic] - 2 * step),
+                            min(hi, grid[ic] + 2 * step) + 1e-12, 1e-4))
     a2 = np.linspace(max(0.01, a0 - 0.1), a0 + 0.1, 41)
     rss2, lin2 = rss_fn(nu, Z, w, g2, a2)
     jc, ja = np.unravel_index(np.argmin(rss2), rss2.shape)
@@ -336,7 +355,8 @@ def _weights(sigma, n):
 
 
 def _clean(nu, Z, sigma=None):
-    nu = np.asarray(nu, float).ravel()
+    # a measured nu equals the requested one to ~1e-12: round so that seeds share a nu
+    nu = np.round(np.asarray(nu, float).ravel(), 9)
     Z = np.asarray(Z, float).ravel()
     ok = np.isfinite(nu) & np.isfinite(Z)
     s = None if sigma is None else np.asarray(sigma, float).ravel()[ok]
@@ -754,8 +774,28 @@ def fig_force_chains(runs, out_dir, notes):
 
 # ---------------------------------------------------------------------------- Fig 2
 
+def _z_fits(nu, Z, n_boot):
+    """Power-law and jump fits of one Z variant (with bootstraps): dict."""
+    e = {}
+    ok = np.isfinite(Z)
+    nu, Z = nu[ok], Z[ok]
+    for key, fn in (("power", fit_power_law), ("jump", fit_jump)):
+        try:
+            f = fn(nu, Z)
+            f.boot = bootstrap(fn, nu, Z, n_boot=n_boot, polish=False) if n_boot else {}
+            e[key] = f
+        except ValueError as err:
+            e[key + "_error"] = str(err)
+    return e
+
+
 def static_fits(rows, n_boot=100):
-    """Fits per (mu, size) and pooled per mu: {(mu, size or 'all'): dict}."""
+    """Fits per (mu, size) and pooled per mu over sizes: {(mu, size or "all"): entry}.
+
+    entry: n, n_nu, seeds; "power" and "jump" fits of Z (the paper's, end of relax);
+    "N_prop" = (c, err, R²) of N = c Z (nu - nu_c)_+ and "G_prop" of G = b Z, with nu_c of
+    the power law; "alt": {"Z_step" | "Z_nr": {"power", "jump"}} the same fits of the other
+    coordination measures."""
     out = {}
     keys = sorted({(r["mu"], r["size"]) for r in rows})
     mus = sorted({k[0] for k in keys})
@@ -763,27 +803,19 @@ def static_fits(rows, n_boot=100):
         sel = [r for r in rows if r["mu"] == mu and (size == "all" or r["size"] == size)]
         if size == "all" and len({r["size"] for r in sel}) < 2:
             continue
-        nu = np.array([r["nu"] for r in sel])
-        Z = np.array([r["Z"] for r in sel])
-        N = np.array([r["N"] for r in sel])
-        G = np.array([r["G"] for r in sel])
+        col = {k: np.array([r[k] for r in sel], float) for k in ("nu", "Z", "Z_step",
+                                                                  "Z_nr", "N", "G")}
+        nu = col["nu"]
         entry = {"n": len(sel), "n_nu": np.unique(np.round(nu, 6)).size,
                  "seeds": len({r["seed"] for r in sel})}
-        try:
-            pw = fit_power_law(nu, Z)
-            pw.boot = bootstrap(fit_power_law, nu, Z, n_boot=n_boot, polish=False) if n_boot else {}
-            entry["power"] = pw
-            c, ce, r2 = fit_proportional(Z * np.clip(nu - pw.nu_c, 0, None), N)
-            entry["N_prop"] = (c, ce, r2)
-        except ValueError as e:
-            entry["power_error"] = str(e)
-        try:
-            jp = fit_jump(nu, Z)
-            jp.boot = bootstrap(fit_jump, nu, Z, n_boot=n_boot, polish=False) if n_boot else {}
-            entry["jump"] = jp
-        except ValueError as e:
-            entry["jump_error"] = str(e)
-        entry["G_prop"] = fit_proportional(Z, G)
+        entry.update(_z_fits(nu, col["Z"], n_boot))
+        if "power" in entry:
+            pw = entry["power"]
+            entry["N_prop"] = fit_proportional(col["Z"] * np.clip(nu - pw.nu_c, 0, None),
+                                               col["N"])
+        entry["G_prop"] = fit_proportional(col["Z"], col["G"])
+        entry["alt"] = {k: _z_fits(nu, col[k], n_boot) for k in ("Z_step", "Z_nr")
+                        if np.isfinite(col[k]).sum() >= 4}
         out[(mu, size)] = entry
     return out
 
@@ -792,56 +824,73 @@ def fig_static(rows, fits, out_dir, notes):
     if not rows:
         notes.append("Fig. 2 skipped: no static sweep runs (relax / step_strain results).")
         return None
-    fig = _new_figure(15, 4.8)
-    axZ, axN, axG = fig.subplots(1, 3)
+    fig = _new_figure(13, 9.5)
+    (axZ, axN), (axG, axA) = fig.subplots(2, 2)
     groups = sorted({(r["mu"], r["size"]) for r in rows})
     for mu, size in groups:
         sel = [r for r in rows if r["mu"] == mu and r["size"] == size]
         nu = np.array([r["nu"] for r in sel])
         col = _mu_color(mu)
         mk = _SIZE_MARKER.get(size, "^")
-        for ax, key in ((axZ, "Z"), (axN, "N"), (axG, "G")):
+        nseed = len({r["seed"] for r in sel})
+        for ax, key in ((axZ, "Z"), (axN, "N"), (axG, "G"), (axA, "Z_step"),
+                        (axA, "Z_nr")):
             u, m, s, c = _group_mean(nu, [r[key] for r in sel])
             ok = np.isfinite(m)
+            if not ok.any():
+                continue
+            hollow = key == "Z_nr"
+            lab = f"mu = {mu:g}, {size} ({nseed} seeds)"
+            if ax is axA:
+                lab = f"{'Z_nr' if hollow else 'Z after step'}: " + lab
             ax.errorbar(u[ok], m[ok], yerr=s[ok], fmt=mk, color=col, ms=5, capsize=2,
-                        mfc="none" if size != "12x12" else col, lw=0.8,
-                        label=f"mu = {mu:g}, {size} ({max(c) if c.size else 0} seeds)")
+                        mfc="none" if hollow else col, lw=0.8, alpha=0.9, label=lab)
     nus = np.array([r["nu"] for r in rows])
-    grid = np.linspace(nus.min() - 0.005, nus.max() + 0.005, 600)
+    grid = np.linspace(nus.min() - 0.005, nus.max() + 0.005, 800)
     for mu in sorted({g[0] for g in groups}):
         sizes = sorted({g[1] for g in groups if g[0] == mu})
         key = (mu, "all") if (mu, "all") in fits else (mu, sizes[0])
         e = fits.get(key, {})
         col = _mu_color(mu)
+        tag = "" if key[1] == "all" else f" ({key[1]})"
         if "power" in e:
             pw = e["power"]
             axZ.plot(grid, pw(grid), "-", color=col, lw=1.3,
-                     label=f"A(nu-nu_c)^alpha: nu_c={pw.nu_c:.3f}, alpha={pw.alpha:.2f}")
-            c = e["N_prop"][0]
+                     label=f"A(nu-nu_c)^alpha{tag}: nu_c={pw.nu_c:.3f}, alpha={pw.alpha:.2f}")
+            c = e.get("N_prop", (np.nan,))[0]
             if np.isfinite(c):
                 axN.plot(grid, c * pw(grid) * np.clip(grid - pw.nu_c, 0, None), "-",
-                         color=col, lw=1.3, label=f"N = {c:.3g} Z (nu - nu_c)")
+                         color=col, lw=1.3, label=f"N = {c:.3g} Z (nu - nu_c){tag}")
             b = e["G_prop"][0]
             if np.isfinite(b):
-                axG.plot(grid, b * pw(grid), "-", color=col, lw=1.3, label=f"G = {b:.3g} Z")
+                axG.plot(grid, b * pw(grid), "-", color=col, lw=1.3, label=f"G = {b:.3g} Z{tag}")
         if "jump" in e:
             jp = e["jump"]
             axZ.plot(grid, jp(grid), "--", color=col, lw=1.0,
-                     label=f"Z_c + A(nu-nu_c)^alpha: nu_c={jp.nu_c:.3f}, Z_c={jp.Z_c:.2f}")
+                     label=f"Z_c + A(nu-nu_c)^alpha{tag}: nu_c={jp.nu_c:.3f}, Z_c={jp.Z_c:.2f}")
+        alt = e.get("alt", {}).get("Z_step", {})
+        if "jump" in alt:
+            jp = alt["jump"]
+            axA.plot(grid, jp(grid), "--", color=col, lw=1.0,
+                     label=f"jump fit of Z after step{tag}: nu_c={jp.nu_c:.3f}")
     for mu, ref in PAPER["static"].items():
         if any(abs(g[0] - mu) < 1e-9 for g in groups):
-            axZ.axvline(ref["nu_c"][0], color=_mu_color(mu), ls=":", lw=0.8)
+            for ax in (axZ, axA):
+                ax.axvline(ref["nu_c"][0], color=_mu_color(mu), ls=":", lw=0.8)
     axZ.set_ylabel("Z (contacts per interior grain)")
-    axN.set_ylabel("N (normal force per length on walls)")
+    axN.set_ylabel("N (normal force per length on the walls)")
     axG.set_ylabel("G = delta sigma / eps")
-    for ax, t in ((axZ, "(a) coordination number"), (axN, "(b) normal stress"),
-                  (axG, "(c) shear modulus")):
+    axA.set_ylabel("Z")
+    for ax, t in ((axZ, "(a) coordination number at the end of relax"),
+                  (axN, "(b) normal stress"), (axG, "(c) shear modulus"),
+                  (axA, "(d) Z after the step strain; Z_nr (hollow)")):
         ax.set_xlabel("solid fraction nu")
         ax.set_title(t, fontsize=10)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper left")
-    axZ.text(0.99, 0.02, "dotted: paper's nu_c", transform=axZ.transAxes, ha="right",
-             fontsize=7, color="0.3")
+        ax.legend(fontsize=7, loc="lower right" if ax in (axZ, axA) else "upper left")
+    for ax in (axZ, axA):
+        ax.text(0.01, 0.98, "dotted: the paper's nu_c", transform=ax.transAxes, ha="left",
+                va="top", fontsize=7, color="0.3")
     fig.suptitle("Static packings after compaction and relaxation (CVBC); error bars: "
                  "std over seeds", fontsize=10)
     fig.tight_layout()
@@ -1134,62 +1183,98 @@ def _paper_cfbc(t):
     return ["–", "–"]
 
 
+def _fit_cells(e):
+    """Table cells of one Z variant's fits: power nu_c, alpha; jump nu_c, Z_c, alpha."""
+    pw, jp = e.get("power"), e.get("jump")
+    pb = pw.boot if pw is not None and pw.boot else {}
+    jb = jp.boot if jp is not None and jp.boot else {}
+    return [
+        f"{_pm(pw.nu_c, pw.nu_c_err, 4)} / {_f(pb.get('nu_c'), 4)}" if pw else "–",
+        f"{_pm(pw.alpha, pw.alpha_err, 2)} / {_f(pb.get('alpha'), 2)}" if pw else "–",
+        (f"{_f(jp.nu_c, 4)} in ({_f(jp.bracket[0], 3)}, {_f(jp.bracket[1], 3)}]"
+         f" / {_f(jb.get('nu_c'), 4)}") if jp else "–",
+        _pm(jp.Z_c, jp.Z_c_err, 2) if jp else "–",
+        _pm(jp.alpha, jp.alpha_err, 2) if jp else "–",
+    ]
+
+
 def _static_md(rows, fits):
     md = []
-    md.append("Z, N at the end of relaxation, G from the step strain; mean ± std over "
-              "seeds.")
+    md.append("Z, Z_nr, N at the end of relaxation (SPEC §7), G and Z after the step "
+              "strain; mean ± std over seeds.")
     md.append("")
     tab = []
     for mu, size in sorted({(r["mu"], r["size"]) for r in rows}):
         sel = [r for r in rows if r["mu"] == mu and r["size"] == size]
         nu = np.array([r["nu"] for r in sel])
-        u, zm, zs, c = _group_mean(nu, [r["Z"] for r in sel])
-        _, nm, ns, _ = _group_mean(nu, [r["N"] for r in sel])
-        _, gm, gs, _ = _group_mean(nu, [r["G"] for r in sel])
-        _, zr, _, _ = _group_mean(nu, [r["Z_nr"] for r in sel])
-        _, cv, _, _ = _group_mean(nu, [float(r["converged"]) for r in sel])
+        col = {k: _group_mean(nu, [r[k] for r in sel]) for k in
+               ("Z", "Z_nr", "Z_step", "N", "G", "converged")}
+        u, _, _, c = col["Z"]
         for k in range(u.size):
-            tab.append([_f(mu, 2), size, _f(u[k], 3), int(c[k]), _pm(zm[k], zs[k], 2),
-                        _f(zr[k], 2), _pm(nm[k], ns[k]), _pm(gm[k], gs[k]),
-                        f"{int(round(cv[k] * c[k]))}/{int(c[k])}"])
-    md.append(_md_table(["mu", "size", "nu", "seeds", "Z", "Z_nr", "N", "G",
-                         "relax converged"], tab))
+            m = {key: (v[1][k], v[2][k]) for key, v in col.items()}
+            tab.append([_f(mu, 2), size, _f(u[k], 3), int(c[k]), _pm(*m["Z"], 2),
+                        _f(m["Z_nr"][0], 2), _pm(*m["Z_step"], 2), _pm(*m["N"]),
+                        _pm(*m["G"]), f"{int(round(m['converged'][0] * c[k]))}/{int(c[k])}"])
+    md.append(_md_table(["mu", "size", "nu", "seeds", "Z", "Z_nr", "Z after step", "N",
+                         "G", "converged"], tab))
     md.append("")
     md.append("### Fits")
     md.append("")
     md.append("Power law (paper): Z = A (nu - nu_c)^alpha above nu_c, 0 below, fitted to "
-              "every point; errors: fit covariance / bootstrap. Jump form (SPEC §7): Z = "
-              "Z_c + A (nu - nu_c)^alpha; its nu_c is bracketed by the sampled nu.")
+              "every point (grid search, then curve_fit); errors: fit covariance / "
+              "bootstrap std. Jump form (SPEC §7): Z = Z_c + A (nu - nu_c)^alpha above "
+              "nu_c, 0 below; the data only bracket its nu_c between two sampled nu "
+              "(covariance error = half the bracket). The bootstrap resamples seeds within "
+              "each nu (or points, with one seed). Paper: nu_c(0) = 0.83 ± 0.01, alpha_0 "
+              "= 0.5 ± 0.1; nu_c(0.5) = 0.805 ± 0.01, alpha_0.5 = 0.3 ± 0.05.")
     md.append("")
     ft = []
-    for (mu, size), e in sorted(fits.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))):
+    order = sorted(fits.items(), key=lambda kv: (kv[0][0], str(kv[0][1])))
+    for (mu, size), e in order:
         ref = PAPER["static"].get(round(mu, 6), {})
-        pw, jp = e.get("power"), e.get("jump")
-        pb = pw.boot if pw and pw.boot else {}
-        jb = jp.boot if jp and jp.boot else {}
-        ft.append([
-            _f(mu, 2), size, f"{e['n']} ({e['n_nu']} nu, {e['seeds']} seeds)",
-            f"{_pm(pw.nu_c, pw.nu_c_err, 4)} / {_f(pb.get('nu_c'), 4)}" if pw else "–",
-            f"{_pm(pw.alpha, pw.alpha_err, 2)} / {_f(pb.get('alpha'), 2)}" if pw else "–",
-            _pm(ref["nu_c"][0], ref["nu_c"][1], 3) if ref else "–",
-            _pm(ref["alpha"][0], ref["alpha"][1], 2) if ref else "–",
-            (f"{_f(jp.nu_c, 4)} in ({_f(jp.bracket[0], 3)}, {_f(jp.bracket[1], 3)}]"
-             f" / {_f(jb.get('nu_c'), 4)}") if jp else "–",
-            _pm(jp.Z_c, jp.Z_c_err, 2) if jp else "–",
-            _pm(jp.alpha, jp.alpha_err, 2) if jp else "–",
-            (f"{_f(e['N_prop'][0], 3)} (R² {_f(e['N_prop'][2], 2)})"
-             if "N_prop" in e else "–"),
-            f"{_f(e['G_prop'][0], 4)} (R² {_f(e['G_prop'][2], 2)})",
-        ])
+        ft.append([_f(mu, 2), size, f"{e['n']} ({e['n_nu']} nu, {e['seeds']} seeds)"] +
+                  _fit_cells(e)[:2] +
+                  [_pm(ref["nu_c"][0], ref["nu_c"][1], 3) if ref else "–",
+                   _pm(ref["alpha"][0], ref["alpha"][1], 2) if ref else "–"] +
+                  _fit_cells(e)[2:] +
+                  [(f"{_f(e['N_prop'][0], 3)} (R² {_f(e['N_prop'][2], 2)})"
+                    if "N_prop" in e else "–"),
+                   f"{_f(e['G_prop'][0], 4)} (R² {_f(e['G_prop'][2], 2)})"])
     md.append(_md_table(
         ["mu", "size", "points", "nu_c (cov / boot)", "alpha (cov / boot)", "paper nu_c",
          "paper alpha", "jump nu_c (bracket) / boot", "jump Z_c", "jump alpha",
          "N = c Z (nu-nu_c): c", "G = b Z: b"], ft))
+    md.append("")
+    md.append("The same fits of the other coordination measures (Z after the step strain's "
+              "relaxation; Z_nr without rattlers):")
+    md.append("")
+    at = []
+    for (mu, size), e in order:
+        for k, ek in e.get("alt", {}).items():
+            at.append([_f(mu, 2), size, k] + _fit_cells(ek))
+    md.append(_md_table(["mu", "size", "measure", "nu_c (cov / boot)", "alpha (cov / boot)",
+                         "jump nu_c (bracket) / boot", "jump Z_c", "jump alpha"], at))
     md.append("")
     nc = [r for r in rows if not r["converged"]]
     if nc:
         md.append(f"{len(nc)} static run(s) did not reach the relaxation threshold "
                   "(`converged = false`): " + ", ".join(f"`{os.path.basename(r['path'])}`"
                                                         for r in nc[:10]))
+        md.append("")
+    loose = [r for r in rows if np.isfinite(r["Z_step"]) and r["Z"] > 0.5 and
+             r["Z_step"] < 0.1 * r["Z"]]
+    if loose:
+        md.append(f"{len(loose)} static run(s) end relax with Z > 0.5 but lose almost all "
+                  "their contacts in the step strain (contacts of vanishing overlap in an "
+                  "unjammed packing, Z_nr = 0, N ≈ 0): " +
+                  ", ".join(f"`{os.path.basename(r['path'])}` (Z {r['Z']:.2f} -> "
+                            f"{r['Z_step']:.2f}, N {r['N']:.1e})" for r in loose[:8]))
+        md.append("")
+    neg = [r for r in rows if np.isfinite(r["G"]) and r["G"] < 0 and r["Z_nr"] > 0]
+    if neg:
+        md.append(f"{len(neg)} rigid packing(s) (Z_nr > 0) with G < 0, i.e. the step's "
+                  "stress change is below the relaxation's residual stress (relax deeper, "
+                  "`ke_threshold`): " + ", ".join(f"`{os.path.basename(r['path'])}` "
+                                                  f"(G {r['G']:.3g})" for r in neg[:8]))
         md.append("")
     return md

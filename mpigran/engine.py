@@ -148,8 +148,6 @@ class Engine:
             w.state[:, K.WOFFREF] = w.state[:, K.WOFF]
         if self.domain is not None:
             history = self.domain.migrate(self, history)
-        perm = owned_order(g.C, g.ids, g.n_own, self.prm)
-        g.permute_owned(perm)
         if self.F.shape[0] < g.ids.size:
             F = np.zeros((g.ids.size, K.NF))
             F[:self.F.shape[0]] = self.F
@@ -157,7 +155,7 @@ class Engine:
         # forces stay with their grains (they matter when a rebuild is asked for between
         # two advances on one rank; inside ``advance`` a rebuild is always followed by new
         # forces, and after migration only ``prime`` can tell a newcomer's force)
-        self.F[:g.n_own] = self.F[perm]
+        g.permute_owned(owned_order(g.C, g.ids, g.n_own, self.prm), self.F)
         if self.domain is not None:
             self.domain.borders(self)
         if self.F.shape[0] < g.ids.size:

@@ -43,11 +43,14 @@ class Grains:
     def ccol(self, c):
         return self.C[:self.n_own, c]
 
-    def permute_owned(self, perm):
-        n = self.n_own
-        self.G[:n] = self.G[perm]
-        self.C[:n] = self.C[perm]
-        self.ids[:n] = self.ids[perm]
+    def permute_owned(self, perm, F=None):
+        """Reorder the owned grains (and the force store F with them)."""
+        from .kernels.neighbors import permute_rows
+        permute_rows(self.G, perm)
+        permute_rows(self.C, perm)
+        if F is not None:
+            permute_rows(F, perm)
+        self.ids[:self.n_own] = self.ids[perm]
 
 
 def make_grains(ids, x, y, vx, vy, omega, radius, mass):

@@ -108,16 +108,21 @@ def find_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic):
         cap = n
 
 
+# cells are a cutoff (REACH = 1) or half a cutoff (REACH = 2, fewer candidates but more
+# cells to visit: slower here at a few grains per cell) wide
+_REACH = 1
+
+
 @njit(cache=True)
 def _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, pa, pb):
-    """Each close pair once, from a half stencil of cells (the cell and four forward
-    neighbours), oriented lower id first. Fills pa, pb up to their size and returns the
-    number of pairs (the caller retries if it is larger); the arrays are never
-    reallocated inside the loop, which would cost reference counting per candidate."""
+    """Each close pair once, from the forward half of a (2 reach + 1)^2 stencil of cells,
+    oriented lower id first. Fills pa, pb up to their size and returns the number of
+    pairs (the caller retries if it is larger); the arrays are never reallocated inside
+    the loop, which would cost reference counting per candidate."""
     L = prm[P_L]
-    cs = prm[P_CELL]
+    cs = prm[P_CELL] / _REACH
     ncx = max(1, int(width / cs))
-    if periodic and ncx < 3:
+    if periodic and ncx < 2 * _REACH + 1:
         ncx = 1  # one column: the minimum image finds pairs across the seam
     ncx, ncy, cell, start, items = _cell_grid(C, n_tot, L, xo, width, periodic, cs, ncx)
     sx = np.empty(n_tot)
@@ -128,39 +133,50 @@ def _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, pa, pb)
         sx[p] = C[i, XREF]
         sy[p] = C[i, YREF]
         sr[p] = G[i, R] + skin
+    # forward half of the stencil: same row to the right, then the rows above
+    nstencil = _REACH + _REACH * (2 * _REACH + 1)
+    ox = np.empty(nstencil, np.int64)
+    oy = np.empty(nstencil, np.int64)
+    m = 0
+    for dx in range(1, _REACH + 1):
+        ox[m] = dx
+        oy[m] = 0
+        m += 1
+    for dy in range(1, _REACH + 1):
+        for dx in range(-_REACH, _REACH + 1):
+            ox[m] = dx
+            oy[m] = dy
+            m += 1
     cap = pa.size
     npair = 0
-    # forward half of the 3x3 stencil: (0,0) itself, (1,0), (-1,1), (0,1), (1,1)
-    ox = np.array([1, -1, 0, 1])
-    oy = np.array([0, 1, 1, 1])
     for c in range(ncx * ncy):
         cy = c // ncx
         cx = c - cy * ncx
-        for p in range(start[c], start[c + 1]):
-            xi = sx[p]
-            yi = sy[p]
-            ri = sr[p]
-            ghost_i = items[p] >= n_own
-            for nb in range(5):
-                if nb == 0:
-                    q0 = p + 1
-                    q1 = start[c + 1]
-                else:
-                    nx = cx + ox[nb - 1]
-                    ny = cy + oy[nb - 1]
-                    if ny >= ncy or (ncx == 1 and ox[nb - 1] != 0):
-                        continue
-                    if periodic:
-                        nx = nx % ncx
-                    elif nx < 0 or nx >= ncx:
-                        continue
-                    cc = ny * ncx + nx
-                    q0 = start[cc]
-                    q1 = start[cc + 1]
-                for q in range(q0, q1):
+        for nb in range(nstencil + 1):
+            if nb == nstencil:
+                cc = c
+            else:
+                if ncx == 1 and ox[nb] != 0:
+                    continue
+                ny = cy + oy[nb]
+                if ny >= ncy:
+                    continue
+                nx = cx + ox[nb]
+                if periodic:
+                    nx = nx % ncx
+                elif nx < 0 or nx >= ncx:
+                    continue
+                cc = ny * ncx + nx
+            for p in range(start[c], start[c + 1]):
+                xi = sx[p]
+                yi = sy[p]
+                ri = sr[p] - skin
+                ghost_i = items[p] >= n_own
+                q0 = p + 1 if cc == c else start[cc]
+                for q in range(q0, start[cc + 1]):
                     dx = _seam(xi - sx[q], L)
                     dy = yi - sy[q]
-                    rc = ri + sr[q] - skin
+                    rc = ri + sr[q]
                     if dx * dx + dy * dy < rc * rc:
                         i = items[p]
                         j = items[q]
@@ -345,3 +361,16 @@ def lookup_history(ids_a, ids_b, tk, ts, out):
             h = (h + 1) & mask
         out[k] = v
     return found
+
+
+@njit(cache=True)
+def permute_rows(A, perm):
+    """A[:n] = A[perm] for n = perm.size, through one buffer."""
+    n = perm.size
+    buf = np.empty((n, A.shape[1]))
+    for i in range(n):
+        for c in range(A.shape[1]):
+            buf[i, c] = A[perm[i], c]
+    for i in range(n):
+        for c in range(A.shape[1]):
+            A[i, c] = buf[i, c]
