@@ -342,7 +342,8 @@ def _grid_search(rss_fn, nu, Z, w, lo, hi):
     rss2, lin2 = rss_fn(nu, Z, w, g2, a2)
     jc, ja = np.unravel_index(np.argmin(rss2), rss2.shape)
     if rss2[jc, ja] <= rss[ic, ia]:
-        return float(g2[jc]), float(a2[ja]), [float(x[jc, ja]) for x in lin2], float(rss2[jc, ja])
+        return (float(g2[jc]), float(a2[ja]), [float(x[jc, ja]) for x in lin2],
+                float(rss2[jc, ja]))
     return float(grid[ic]), float(a0), [float(x[ic, ia]) for x in lin], float(rss[ic, ia])
 
 
@@ -405,7 +406,8 @@ def fit_power_law(nu, Z, sigma=None, nu_c_below=0.05, polish=True):
         cov = _cov_at(model, nu, Z, w, best.values().values())
     best.cov = cov
     if cov is not None and np.all(np.isfinite(np.diag(cov))):
-        best.nu_c_err, best.A_err, best.alpha_err = map(float, np.sqrt(np.abs(np.diag(cov))))
+        errs = np.sqrt(np.abs(np.diag(cov)))
+        best.nu_c_err, best.A_err, best.alpha_err = map(float, errs)
     return best
 
 
@@ -613,8 +615,16 @@ def shear_table(runs, kind):
                 row[f"{k}_{suf}"] = float(res.get(f"{k}_{suf}", np.nan))
         s = r.series
         if mask is not None and mask.any():
+            nu = s["nu"][mask]
             row["strain_end"] = float(s["strain"][mask][-1])
-            row["nu_start"] = float(s["nu"][mask][0])
+            row["nu_start"], row["nu_min"], row["nu_max"] = (float(nu[0]), float(nu.min()),
+                                                            float(nu.max()))
+            # drift of nu across the steady window: last quarter minus third quarter
+            q = nu.size // 4
+            row["nu_drift"] = float(nu[3 * q:].mean() - nu[2 * q:3 * q].mean()) \
+                if q >= 2 else float("nan")
+            row["steady"] = bool(np.isfinite(row["nu_drift"]) and
+                                 abs(row["nu_drift"]) <= max(3 * row["nu_sem"], 2e-3))
         rows.append(row)
     return rows
 
@@ -650,14 +660,19 @@ def _snapshot_frames(info):
     if mask is None or not info.run.snapshots:
         return []
     steps = s["step"]
-    out = []
+    steady = _steady(mask)
+    out, out_steady = [], []
     for snap in info.run.snapshots:
         k = int(np.clip(np.searchsorted(steps, snap), 0, steps.size - 1))
         if k > 0 and abs(steps[k - 1] - snap) <= abs(steps[k] - snap):
             k -= 1
         if s["stage"][k] == idx:
             out.append((snap, k))
-    return out
+            if steady[k]:
+                out_steady.append((snap, k))
+    # the start of a shear stage is the prestressed relaxed packing, not a state of the
+    # flow: pick from the steady part when it has snapshots enough
+    return out_steady if len(out_steady) >= 2 else out
 
 
 def _wall_positions(info, row, kind_idx):
@@ -689,13 +704,15 @@ def _draw_packing(ax, snap, walls, fn_ref, title):
     circles = []
     for dx in (-length, 0.0, length):
         near = (x + dx > -1.0) & (x + dx < length + 1.0)
-        circles += [Circle((xi + dx, yi), ri) for xi, yi, ri in zip(x[near], y[near], r[near])]
+        circles += [Circle((xi + dx, yi), ri)
+                    for xi, yi, ri in zip(x[near], y[near], r[near])]
     ax.add_collection(PatchCollection(circles, facecolor="0.88", edgecolor="0.55",
                                       linewidths=0.3))
     wc = []
     for dx in (-length, 0.0, length):
         wc += [Circle((xi + dx, yi), ri) for xi, yi, ri in zip(wx, wy, wr)]
-    ax.add_collection(PatchCollection(wc, facecolor="0.45", edgecolor="0.25", linewidths=0.3))
+    ax.add_collection(PatchCollection(wc, facecolor="0.45", edgecolor="0.25",
+                                      linewidths=0.3))
     ci, cj, fn = snap["contact_i"], snap["contact_j"], snap["fn"]
     pos = fn > 0
     ci, cj, fn = ci[pos], cj[pos], fn[pos]
@@ -753,7 +770,8 @@ def fig_force_chains(runs, out_dir, notes):
     fig = _new_figure(12, 6.2)
     axes = fig.subplots(1, 2)
     counts = []
-    for ax, (step, k), snap, lab in zip(axes, (jam, loose), snaps, ("t1: jammed", "t2: loose")):
+    labels = ("t1: jammed", "t2: loose")
+    for ax, (step, k), snap, lab in zip(axes, (jam, loose), snaps, labels):
         walls = _wall_positions(info, k, "shear_cvbc")
         if walls is None:
             notes.append("Fig. 1 skipped: the run has no /walls.")
@@ -761,8 +779,9 @@ def fig_force_chains(runs, out_dir, notes):
         title = (f"({lab}) step {step}, strain {s['strain'][k]:.3f}: Z = {s['Z'][k]:.2f}, "
                  f"sigma = {s['sigma'][k]:.2e}, N = {s['N'][k]:.2e}")
         counts.append(_draw_packing(ax, snap, walls, fn_ref, title))
+    v = info.result("shear_cvbc")[1].get("velocity", float("nan"))
     fig.suptitle(f"Force chains, CVBC {info.size_label}, mu = {info.mu:g}, "
-                 f"nu = {s['nu'][jam[1]]:.3f}, v = {info.result('shear_cvbc')[1].get('velocity', float('nan')):g} "
+                 f"nu = {s['nu'][jam[1]]:.3f}, v = {v:g} "
                  f"(line width ∝ fn, max fn = {fn_ref:.2e})", fontsize=10)
     fig.tight_layout()
     path = _save(fig, Path(out_dir) / "fig1_force_chains.png")
@@ -856,18 +875,21 @@ def fig_static(rows, fits, out_dir, notes):
         if "power" in e:
             pw = e["power"]
             axZ.plot(grid, pw(grid), "-", color=col, lw=1.3,
-                     label=f"A(nu-nu_c)^alpha{tag}: nu_c={pw.nu_c:.3f}, alpha={pw.alpha:.2f}")
+                     label=f"A(nu-nu_c)^alpha{tag}: nu_c={pw.nu_c:.3f}, "
+                           f"alpha={pw.alpha:.2f}")
             c = e.get("N_prop", (np.nan,))[0]
             if np.isfinite(c):
                 axN.plot(grid, c * pw(grid) * np.clip(grid - pw.nu_c, 0, None), "-",
                          color=col, lw=1.3, label=f"N = {c:.3g} Z (nu - nu_c){tag}")
             b = e["G_prop"][0]
             if np.isfinite(b):
-                axG.plot(grid, b * pw(grid), "-", color=col, lw=1.3, label=f"G = {b:.3g} Z{tag}")
+                axG.plot(grid, b * pw(grid), "-", color=col, lw=1.3,
+                         label=f"G = {b:.3g} Z{tag}")
         if "jump" in e:
             jp = e["jump"]
             axZ.plot(grid, jp(grid), "--", color=col, lw=1.0,
-                     label=f"Z_c + A(nu-nu_c)^alpha{tag}: nu_c={jp.nu_c:.3f}, Z_c={jp.Z_c:.2f}")
+                     label=f"Z_c + A(nu-nu_c)^alpha{tag}: nu_c={jp.nu_c:.3f}, "
+                           f"Z_c={jp.Z_c:.2f}")
         alt = e.get("alt", {}).get("Z_step", {})
         if "jump" in alt:
             jp = alt["jump"]
@@ -963,7 +985,12 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
                 for ax in (aZ, aS):
                     ax.axvspan(st[0], st[-1], color="0.9", zorder=0)
             sp = spectra.get(row["path"])
-            if sp is not None:
+            if sp is None:
+                aP.text(0.5, 0.5, "no spectrum: sigma is constant\n(or the steady part is "
+                        "too short)" if np.ptp(s["sigma"][mask]) == 0 else
+                        "no spectrum: steady part too short", transform=aP.transAxes,
+                        ha="center", va="center", fontsize=8, color="0.3")
+            else:
                 aP.loglog(sp.f, sp.psd, lw=0.6, color=col, alpha=0.8, label=lab)
                 fb = np.geomspace(*sp.band, 20)
                 aP.loglog(fb, sp.line(fb), "--", color="tab:red", lw=1.4,
@@ -980,8 +1007,9 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
             ax.grid(alpha=0.3)
         aP.set_xlabel("frequency f (1/t0)")
         aP.grid(alpha=0.3, which="both")
-        aP.legend(fontsize=7)
-        aZ.legend(fontsize=7)
+        for ax in (aP, aZ):
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=7)
     if several_v:
         ax = axes[-1][0]
         for n in nus:
@@ -1027,10 +1055,27 @@ def fig_cfbc(table, fits, out_dir, notes):
         N = np.array([t["N_applied"] for t in sel])
         col = _mu_color(mu)
         ls = "-" if v == min(t["velocity"] for t in table) else "--"
-        kw = dict(fmt=markers[g % len(markers)] + ls, color=col, ms=5, capsize=3, lw=0.9,
+        mk = markers[g % len(markers)]
+        kw = dict(fmt=mk + ls, color=col, ms=5, capsize=3, lw=0.9,
                   label=f"mu = {mu:g}, v = {v:g}")
-        axn.errorbar(N, [t["nu_mean"] for t in sel], yerr=[t["nu_std"] for t in sel], **kw)
+        nu_m = np.array([t["nu_mean"] for t in sel])
+        axn.errorbar(N, nu_m, yerr=[t["nu_std"] for t in sel], **kw)
         axz.errorbar(N, [t["Z_mean"] for t in sel], yerr=[t["Z_std"] for t in sel], **kw)
+        bad = np.array([not t.get("steady", False) for t in sel])
+        if bad.any():   # not steady in the averaging window: ringed in white
+            for ax, y in ((axn, nu_m), (axz, [t["Z_mean"] for t in sel])):
+                ax.plot(N[bad], np.asarray(y)[bad], mk, color="w", ms=2.5, zorder=5)
+    # keep the critical range readable: far-decompacted layers go to the bottom edge
+    nu_all = np.array([t["nu_mean"] for t in table])
+    lo = min(0.76, float(np.nanmin(nu_all[nu_all > 0.7])) - 0.01) if (nu_all > 0.7).any() \
+        else None
+    if lo is not None and (nu_all < lo).any():
+        axn.set_ylim(lo, max(0.87, float(np.nanmax(nu_all)) + 0.01))
+        for t in table:
+            if t["nu_mean"] < lo:
+                axn.annotate(f"<nu> = {t['nu_mean']:.2f}", (t["N_applied"], lo),
+                             xytext=(t["N_applied"], lo + 0.012), ha="center", fontsize=7,
+                             arrowprops=dict(arrowstyle="->", color="0.3"))
     mus = sorted({t["mu"] for t in table})
     for mu in mus:
         ref = PAPER["cfbc_nu_c"].get(round(mu, 6))
@@ -1056,8 +1101,8 @@ def fig_cfbc(table, fits, out_dir, notes):
         ax.set_title(t, fontsize=10)
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
-    fig.suptitle("CFBC shear: the layer's own solid fraction (second half of the stage)",
-                 fontsize=10)
+    fig.suptitle("CFBC shear: the layer's own solid fraction (second half of the stage; "
+                 "white dot: not steady in that window)", fontsize=10)
     fig.tight_layout()
     return _save(fig, Path(out_dir) / "fig4_cfbc.png")
 
@@ -1094,7 +1139,8 @@ def report(dirs, out_dir, n_boot=100):
     runs = load_runs(dirs, warn=notes.append)
     md = ["# mpigran report", "",
           f"{len(runs)} run(s) from: " + ", ".join(f"`{d}`" for d in dirs), ""]
-    kinds = {k: sum(k in r.kinds for r in runs) for k in ("static", "shear_cvbc", "shear_cfbc")}
+    kinds = {k: sum(k in r.kinds for r in runs)
+             for k in ("static", "shear_cvbc", "shear_cfbc")}
     md.append("Static sweep points: {static}; CVBC runs: {shear_cvbc}; CFBC runs: "
               "{shear_cfbc}.".format(**kinds))
     md.append("")
@@ -1106,7 +1152,9 @@ def report(dirs, out_dir, n_boot=100):
         figures.append(p)
         md += ["## Fig. 1 — force chains (CVBC)", "",
                f"![fig1]({os.path.basename(p)})", "",
-               f"Run `{meta['run']}`, {meta['n_snapshots']} shear-stage snapshots: most "
+               f"Run `{meta['run']}`, {meta['n_snapshots']} snapshots in the shear stage's "
+               "steady part (its second half, or the whole stage if it has fewer than "
+               "two there): most "
                f"jammed at step {meta['jammed'][0]} (Z = {meta['jammed'][1]:.2f}, "
                f"{meta['jammed'][2]} loaded contacts), loosest at step {meta['loose'][0]} "
                f"(Z = {meta['loose'][1]:.2f}, {meta['loose'][2]} loaded contacts). Wall "
@@ -1156,16 +1204,29 @@ def report(dirs, out_dir, n_boot=100):
                "Steady state = second half of the shear stage. <N> is the measured normal "
                "stress on the top wall (it should average to the applied N).", ""]
         md.append(_md_table(
-            ["run", "mu", "v", "N applied", "<N> measured", "strain", "<nu> ± std",
-             "sem(nu)", "<Z> ± std", "<Z_nr>", "paper <nu>", "paper <Z>"],
+            ["run", "mu", "v", "N applied", "<N> measured", "strain", "nu range in stage",
+             "<nu> ± std", "sem(nu)", "nu drift", "<Z> ± std", "<Z_nr>", "paper <nu>",
+             "paper <Z>"],
             [[os.path.basename(t["path"]), _f(t["mu"], 2), f"{t['velocity']:g}",
               f"{t['N_applied']:g}", _f(t["N_mean"]), _f(t.get("strain_end", np.nan), 3),
+              f"{_f(t.get('nu_min', np.nan), 3)}–{_f(t.get('nu_max', np.nan), 3)}",
               _pm(t["nu_mean"], t["nu_std"], 4), _f(t["nu_sem"], 4),
+              _f(t.get("nu_drift", np.nan), 4) + ("" if t.get("steady", False) else " (!)"),
               _pm(t["Z_mean"], t["Z_std"], 2), _f(t["Z_nr_mean"], 2)] + _paper_cfbc(t)
              for t in sorted(cf, key=lambda t: (t["mu"], t["velocity"], t["N_applied"]))]))
-        md += ["", "Paper: <nu> ≈ 0.805 for N in 1e-6..1e-3 at v = 1e-4 (mu = 0.5), above "
-               "nu_c at N = 1e-2, below it at v = 1e-3 with N <= 1e-5; frictionless "
-               "<nu> ≈ 0.835.", ""]
+        md += ["", "nu drift: mean nu over the last quarter of the stage minus that over "
+               "the third quarter; (!) marks a drift above max(3 sem, 0.002), i.e. a layer "
+               "that has not reached its steady state within the stage."]
+        bad = [t for t in cf if not t.get("steady", False)]
+        if bad:
+            notes.append(f"{len(bad)} CFBC run(s) not steady in the averaging window: " +
+                         ", ".join(f"`{os.path.basename(t['path'])}` (nu "
+                                   f"{t['nu_start']:.3f} at the first shear row, "
+                                   f"{t['nu_min']:.3f}–{t['nu_max']:.3f} over the stage)"
+                                   for t in bad[:8]))
+        md += ["", "Paper: <nu> ≈ 0.805 for N in 1e-6..1e-3 at v = 1e-4 (mu = 0.5), "
+               "above nu_c at N = 1e-2, below it at v = 1e-3 with N <= 1e-5; "
+               "frictionless <nu> ≈ 0.835.", ""]
 
     if notes:
         md += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
@@ -1214,7 +1275,8 @@ def _static_md(rows, fits):
             m = {key: (v[1][k], v[2][k]) for key, v in col.items()}
             tab.append([_f(mu, 2), size, _f(u[k], 3), int(c[k]), _pm(*m["Z"], 2),
                         _f(m["Z_nr"][0], 2), _pm(*m["Z_step"], 2), _pm(*m["N"]),
-                        _pm(*m["G"]), f"{int(round(m['converged'][0] * c[k]))}/{int(c[k])}"])
+                        _pm(*m["G"]),
+                        f"{int(round(m['converged'][0] * c[k]))}/{int(c[k])}"])
     md.append(_md_table(["mu", "size", "nu", "seeds", "Z", "Z_nr", "Z after step", "N",
                          "G", "converged"], tab))
     md.append("")

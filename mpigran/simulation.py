@@ -283,10 +283,41 @@ class Simulation:
                 n = min(n, every - e.step % every)
         return max(int(n), 0)
 
+    def check(self):
+        """Stop at once, naming the step and the grains, if any grain has a non-finite
+        state or has left the space between the walls; the last checkpoint on disk is the
+        last good state."""
+        from .engine import SimulationError
+        from .kernels.measure import insane_grains
+        e = self.engine
+        g, st = e.grains, e.walls.state
+        idx, kind = insane_grains(g.G, g.n_own, st[0, K.WY], st[1, K.WY])
+        bad = self.world.gather((g.ids[idx], kind))
+        msg = None
+        if self.world.root:
+            ids = np.concatenate([b[0] for b in bad])
+            kinds = np.concatenate([b[1] for b in bad])
+            if ids.size:
+                nonfinite = ids[kinds == 1]
+                if nonfinite.size:
+                    msg = (f"step {e.step}: non-finite position or velocity of grain(s) "
+                           f"{sorted(nonfinite.tolist())[:10]} (unstable: reduce run.dt?)")
+                else:
+                    msg = (f"step {e.step}: grain(s) {sorted(ids.tolist())[:10]} left the "
+                           "space between the walls (squeezed through a wall)")
+                msg += "; the last checkpoint holds the last good state"
+        msg = self.world.bcast(msg)
+        if msg:
+            self.log("error: " + msg)
+            raise SimulationError(msg)
+
     def _after_chunk(self, stage, t0, steps0):
         e = self.engine
         out = self.scene.output
         row = None
+        if e.step % out.series_every == 0 or (out.checkpoint_every and
+                                               e.step % out.checkpoint_every == 0):
+            self.check()
         if e.step % out.series_every == 0:
             row = self._write_row()
         if out.snapshot_every and e.step % out.snapshot_every == 0:

@@ -206,3 +206,28 @@ def contact_forces(G, ids, n_own, pa, pb, S, wi, wk, WS, wgx, wside, wids, Wst, 
         ft[m] = -ks * WS[k]
         m += 1
     return ci[:m].copy(), cj[:m].copy(), fn[:m].copy(), ft[:m].copy()
+
+
+@njit(cache=True)
+def insane_grains(G, n_own, y_bottom, y_top):
+    """Owned grains with a non-finite position, velocity or spin, or whose centre has
+    left the space between the walls' centre lines (squeezed through a wall). Returns
+    (indices, kind) with kind 1 non-finite, 2 outside the walls."""
+    out = np.empty(n_own, np.int64)
+    kind = np.empty(n_own, np.int64)
+    m = 0
+    for i in range(n_own):
+        ok = True
+        for c in range(5):
+            v = G[i, c]
+            if not (v - v == 0.0):
+                ok = False
+        if not ok:
+            out[m] = i
+            kind[m] = 1
+            m += 1
+        elif G[i, Y] < y_bottom or G[i, Y] > y_top:
+            out[m] = i
+            kind[m] = 2
+            m += 1
+    return out[:m].copy(), kind[:m].copy()
