@@ -116,6 +116,10 @@ class StripDomain:
         self.width = self.L / self.P
         if self.width < self.halo:
             best = max(1, int(self.L // self.halo))
+            while self.L / (best + 1) >= self.halo:
+                best += 1
+            while best > 1 and self.L / best < self.halo:
+                best -= 1
             raise DecompositionError(
                 f"{self.P} ranks: strips of width {self.width:.4g} are narrower than the "
                 f"neighbour cutoff {self.halo:.4g} (2 R_max + skin); at most {best} ranks "
@@ -138,6 +142,9 @@ class StripDomain:
         return np.minimum((np.asarray(x) / self.width).astype(np.int64), self.P - 1)
 
     def cell_range(self):
+        if (self.hi - self.lo) + 2.0 * self.halo >= self.L:
+            # two strips: the strip and its halos would wrap onto themselves
+            return 0.0, self.L, True
         return self.lo - self.halo, (self.hi - self.lo) + 2.0 * self.halo, False
 
     def select_owned(self, grains):

@@ -16,7 +16,8 @@ from .kernels.exact import FIX_LEN
 from .kernels.loop import advance as _advance, local_forces, set_wall_forces, REBUILD
 from .kernels.integrate import close_step
 from .kernels.contact import affine_shear as _affine_shear
-from .kernels.neighbors import (find_pairs, find_wall_pairs, owned_order, nonzero_history,
+from .kernels.neighbors import (KEY_SHIFT, find_pairs, find_wall_pairs, owned_order,
+                                nonzero_history,
                                 history_table, lookup_history)
 
 
@@ -142,6 +143,15 @@ class Engine:
         g, w = self.grains, self.walls
         if not from_refs:
             n = g.n_own
+            dx = g.G[:n, K.X] - g.C[:n, K.XREF]
+            dx -= self.L * np.rint(dx / self.L)
+            dy = g.G[:n, K.Y] - g.C[:n, K.YREF]
+            far = dx * dx + dy * dy > self.prm[K.P_CELL] ** 2
+            bad = far.any() if self.domain is None else self.domain.world.any(far.any())
+            if bad:
+                raise SimulationError(
+                    f"step {self.step}: grain(s) {g.ids[:n][far][:5].tolist()} moved "
+                    "farther than a neighbour cutoff since the last neighbour-list build")
             g.C[:n, K.XREF] = g.G[:n, K.X]
             g.C[:n, K.YREF] = g.G[:n, K.Y]
             w.state[:, K.WYREF] = w.state[:, K.WY]
@@ -170,14 +180,28 @@ class Engine:
         self.S = np.zeros(self.pa.size)
         self.WS = np.zeros(self.wi.size)
         keys, s = history
+        lost = 0
         if self.frictional and keys.size:
             tk, ts = history_table(keys, s)
             f1 = lookup_history(g.ids[self.pa], g.ids[self.pb], tk, ts, self.S)
             f2 = lookup_history(g.ids[self.wi], w.ids[self.wk], tk, ts, self.WS)
-            if self.domain is None and f1 + f2 != keys.size:
-                raise SimulationError(
-                    f"step {self.step}: {keys.size - f1 - f2} contact histories lost at a "
-                    "neighbour-list rebuild (a grain moved farther than skin/2)")
+            lost = keys.size - f1 - f2
+            if self.domain is not None:
+                # a rank holds histories of pairs it no longer lists; those of pairs
+                # with an owned grain must all be found again
+                lo = keys // KEY_SHIFT
+                own = g.ids[:g.n_own]
+                mine = np.isin(lo, own) | np.isin(keys - lo * KEY_SHIFT, own)
+                ka = (np.minimum(g.ids[self.pa], g.ids[self.pb]) * KEY_SHIFT
+                      + np.maximum(g.ids[self.pa], g.ids[self.pb]))
+                kw = g.ids[self.wi] * KEY_SHIFT + w.ids[self.wk]
+                lost = int((mine & ~np.isin(keys, np.concatenate([ka, kw]))).sum())
+        if self.domain is not None and self.frictional:
+            lost = int(self.domain.world.int_sum(np.array([lost]))[0])
+        if lost:
+            raise SimulationError(
+                f"step {self.step}: {lost} contact histories lost at a "
+                "neighbour-list rebuild (a grain moved farther than skin/2)")
         self.rebuilds += 1
 
     # ---- stepping ------------------------------------------------------------------

@@ -18,9 +18,9 @@ from .layout import (X, Y, VX, VY, W, R, IM, II, FX, FY, TQ, FDAMP, FFRIC, FOPEN
 def _drift(G, C, i, vx, vy, dt, L):
     x = G[i, X] + dt * vx
     y = G[i, Y] + dt * vy
-    if x < 0.0:
+    while x < 0.0:
         x += L
-    if x >= L:
+    while x >= L:
         x -= L
     G[i, X] = x
     G[i, Y] = y

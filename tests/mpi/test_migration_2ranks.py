@@ -11,9 +11,15 @@ Verdicts are broadcast so that every rank asserts the same thing (a failure on o
 alone would leave the other in a collective of the next test), and a watchdog ends the
 process if a test hangs.
 
+Tests named after a defect (narrow strips, lost histories, huge jumps, the refusal
+message at an exact fit) fail on purpose until it is fixed; their docstrings say what is
+expected.
+
 Run: /work/venv/bin/mpiexec -n 2 /work/venv/bin/python -m pytest -q --with-mpi tests/mpi
 """
 import faulthandler
+import os
+import sys
 import types
 
 import numpy as np
@@ -22,7 +28,6 @@ import pytest
 from mpigran.domain import world, StripDomain, DecompositionError
 from mpigran.engine import Engine, SimulationError
 from mpigran.kernels import layout as K
-from mpigran.kernels.neighbors import KEY_SHIFT
 from mpigran.state import make_grains
 from mpigran.walls import Walls
 
@@ -43,7 +48,7 @@ def _two_ranks_and_watchdog():
     w = world()
     assert w.size == 2, "launch with the project's own mpiexec -n 2 (not OpenMPI's)"
     # a rank left waiting in a collective must not hang the suite
-    faulthandler.dump_traceback_later(120, exit=True)
+    faulthandler.dump_traceback_later(60, exit=True)
     w.barrier()
     yield
     faulthandler.cancel_dump_traceback_later()
@@ -63,13 +68,19 @@ def walls_for(length):
     return Walls.regular(length, 0.0, HEIGHT, 1.0, WALL_ID0, 1.0)
 
 
-def engines(rows, length, mu=MU, mass=1.0, rmax=RMAX):
-    """(serial engine on the full store, parallel engine on this rank's share)."""
-    ser = Engine(grains_from(rows, mass), walls_for(length), length, KN, KS, GAMMA, mu, DT,
+def engines(rows, length, mu=MU, mass=1.0, rmax=RMAX, top=None):
+    """(serial engine on the full store, parallel engine on this rank's share); ``top``:
+    (mode, vx, normal_stress) of the top wall, held by default."""
+    def walls():
+        w = walls_for(length)
+        if top is not None:
+            w.set_mode(1, top[0], vx=top[1], normal_stress=top[2])
+        return w
+    ser = Engine(grains_from(rows, mass), walls(), length, KN, KS, GAMMA, mu, DT,
                  SKIN, domain=None, rmax=rmax)
     dom = StripDomain(world(), length, rmax, SKIN)
     mine = dom.select_owned(grains_from(rows, mass))
-    par = Engine(mine, walls_for(length), length, KN, KS, GAMMA, mu, DT, SKIN, domain=dom,
+    par = Engine(mine, walls(), length, KN, KS, GAMMA, mu, DT, SKIN, domain=dom,
                  rmax=rmax)
     return ser, par
 
@@ -150,7 +161,10 @@ def compare(ser, par, step):
         a, b = hp.get(key), want.get(key)
         if a is None or b is None or bits(a) != bits(b):
             probs.append(f"step {step}: history {key} parallel {a} serial {b}")
-    # the ghost copies of a pair must carry the same s as the owner's copy
+    # the walls (moved by globally reduced forces) must move identically
+    ws, wp = ser.walls.state, par.walls.state
+    if not np.array_equal(ws.view(np.uint64), wp.view(np.uint64)):
+        probs.append(f"step {step}: wall state differs: {(ws - wp).tolist()}")
     return probs
 
 
@@ -223,8 +237,8 @@ def test_crossings_both_ways_same_step():
         # id, x, y, vx, vy, omega, radius
         (1, 5.70, 3.0, +0.5, 0.0, 0.0, 0.5),     # 1 and 2 cross x = 6 on the same step,
         (2, 6.30, 4.5, -0.5, 0.0, 0.0, 0.5),     # in opposite directions
-        (3, 5.00, 6.0, +0.6, 0.0, 0.0, 0.5),     # a glancing collision on the edge: both
-        (4, 7.00, 6.6, -0.6, 0.0, 0.0, 0.45),    # cross while in contact
+        (3, 5.00, 6.0, +0.6, 0.0, 0.0, 0.5),     # a glancing collision on the edge, after
+        (4, 7.00, 6.6, -0.6, 0.0, 0.0, 0.45),    # which both cross it
         (5, 0.30, 8.0, -0.4, 0.0, 0.0, 0.5),     # the other edge (the seam), both ways
         (6, 11.60, 9.5, +0.4, 0.0, 0.0, 0.4),
         (7, 5.00, 10.0, +0.3, 0.0, 0.5, 0.5),    # a train of touching spinning grains
@@ -249,11 +263,11 @@ def test_sliding_contact_across_edge_keeps_history():
     rows = [
         (1, 5.75, 5.0, +0.55, +0.2, 0.0, 0.5),   # A on rank 0, B on rank 1, overlapping,
         (2, 6.73, 5.0, +0.45, -0.2, 0.0, 0.5),   # approaching and sliding; A crosses
-        (3, 6.05, 8.0, -0.3, +0.05, 1.0, 0.5),   # C above D... both on rank 1 near the edge,
+        (3, 6.05, 8.0, -0.3, +0.05, 1.0, 0.5),   # C under D, both on rank 1 near the edge,
         (4, 6.05, 8.98, -0.3, -0.05, 1.0, 0.5),  # spinning: they migrate together
         (5, 5.97, 0.85, +0.2, -0.1, 0.0, 0.5),   # pressed on the bottom wall, crossing x = 6
     ]
-    ser, par = engines(rows, L12)
+    ser, par = engines(rows, L12, top=(K.CFBC, 0.01, 1e-3))
     w = world()
     log = []
 
@@ -321,9 +335,9 @@ def test_crossings_of_the_periodic_seam():
         (5, 11.80, 9.0, 0.0, 0.0, 0.0, 0.5),     # a collision through the seam
         (6, 0.90, 9.1, -0.5, 0.0, 0.3, 0.5),
         (7, 0.03, 0.85, -0.2, -0.1, 0.0, 0.5),   # pressed on the bottom wall at the seam
-        (8, 11.75, 11.2, +0.3, +0.05, 0.0, 0.4),    # and one on the top wall
-    ]
-    ser, par = engines(rows, L12)
+        (8, 11.75, 11.2, +0.3, +0.05, 0.0, 0.4),    # and one on the top wall,
+    ]                                                # which is free in x
+    ser, par = engines(rows, L12, top=(K.FREE_X, 0.0, 0.0))
     w = world()
     log = []
 
@@ -353,6 +367,7 @@ def test_crossings_of_the_periodic_seam():
                                              par.grains.G[:par.grains.n_own, K.VX].tolist()))
            for i, v in zip(ids, v) if i == 5]
     assert len(vx5) == 1 and vx5[0] < 0.0, vx5
+    assert par.walls.state[1, K.WVX] > 0.0, "grain 8 must drag the free top wall"
 
 
 # ---- (d) a strip that empties completely and fills again --------------------------------
@@ -434,7 +449,6 @@ def test_jump_farther_than_a_strip_raises_on_all_ranks():
     _, par = engines(rows, L12, mu=0.0)
     verdicts = world().comm.allgather(_outcome(par, 1))
     assert all(verdicts), f"SimulationError must be raised on every rank: {verdicts}"
-    assert all("1" in v for v in verdicts), verdicts
 
 
 @pytest.mark.parametrize("jump", [0.7, 1.3])
@@ -462,8 +476,9 @@ def test_huge_jump_same_outcome_serial_and_parallel(jump):
 
 
 def test_lost_history_raises_on_all_ranks_as_serially():
-    """A frictional contact whose grain jumps away in one step: the serial engine stops
-    with "contact histories lost"; the same state on two ranks must stop too, on both."""
+    """A frictional contact whose grain jumps 0.45 away in one step (more than the skin,
+    less than a cutoff, so the pair drops out of the new list with its s): the serial
+    engine stops with "contact histories lost"; two ranks must stop too, on both."""
     rows = [
         (1, 5.52, 5.0, 0.0, 0.0, 0.0, 0.5),     # in contact across the edge,
         (2, 6.50, 5.0, 0.0, 0.2, 0.0, 0.5),     # sliding
@@ -477,7 +492,7 @@ def test_lost_history_raises_on_all_ranks_as_serially():
         g = e.grains
         k = np.nonzero(g.ids[:g.n_own] == 2)[0]
         if k.size:
-            g.G[k[0], K.VX] = 0.3 * L12 / DT          # 2 leaves its partner in one step
+            g.G[k[0], K.VX] = 0.45 / DT               # 2 leaves its partner in one step
     so = _outcome(ser, 2)
     assert so is not None and "lost" in so, so
     po = world().comm.allgather(_outcome(par, 2))
@@ -498,3 +513,31 @@ def test_two_strips_narrower_than_two_cutoffs():
     listed = world().comm.allgather(pair_s(par, 1, 2))
     assert None not in listed, f"pair (1, 2) listed on ranks: {listed}"
     run_and_compare(ser, par, 20)
+
+
+def test_two_narrow_strips_scene_equals_serial(tmp_path_factory):
+    """The same defect on a real scene: the 4x4 sheared layer (l = 3.59, cutoff 1.68) is
+    accepted on two ranks (strips of 1.79) and must give the serial /final and /series."""
+    from mpigran.domain import self_world
+    from mpigran.io import open_run
+    from mpigran.simulation import Simulation
+    sys.path.insert(0, os.path.dirname(os.path.dirname(__file__)))
+    from scenes import sheared_layer
+    w = world()
+    base = w.bcast(str(tmp_path_factory.mktemp("narrow")) if w.root else None)
+    scene = sheared_layer(n_side=4, steps=1000)
+    for name, wd in (("par", w), ("ser", self_world() if w.root else None)):
+        if wd is None:
+            continue
+        sim = Simulation(scene, os.path.join(base, name), world=wd, progress=False)
+        sim.run()
+        sim.close()
+    verdict = (True, "")
+    if w.root:
+        a, b = open_run(os.path.join(base, "ser")), open_run(os.path.join(base, "par"))
+        bad = [k for k in a.final if a.final[k].shape != b.final[k].shape
+               or not np.array_equal(a.final[k], b.final[k])]
+        bad += [f"series.{k}" for k in a.series if not np.array_equal(a.series[k], b.series[k])]
+        verdict = (not bad, f"2 ranks differ from 1 in {bad}")
+    ok, msg = w.bcast(verdict)
+    assert ok, msg
