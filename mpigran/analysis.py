@@ -48,6 +48,9 @@ __all__ = [
     "SpectrumFit",
     "spectrum_slope",
     "shear_table",
+    "static_fits",
+    "cvbc_spectra",
+    "Z_VARIANTS",
     "fig_force_chains",
     "fig_static",
     "fig_cvbc",
@@ -100,8 +103,8 @@ class RunInfo:
 
     def result(self, stage_type, last=True):
         """(index, attrs) of the last (or first) result of a stage type, or (None, None)."""
-        hits = [(int(k.split("_", 1)[0]), v) for k, v in self.results.items()
-                if k.split("_", 1)[1] == stage_type]
+        hits = [(int(k.partition("_")[0]), v) for k, v in self.results.items()
+                if k.partition("_")[2] == stage_type and k.partition("_")[0].isdigit()]
         if not hits:
             return None, None
         return hits[-1] if last else hits[0]
@@ -150,7 +153,7 @@ def load_runs(dirs, warn=None):
                        name=scene.get("name", f.parent.name),
                        mu=float(scene.get("contact", {}).get("mu", float("nan"))),
                        count=int(count), seed=int(grains.get("seed", 0)))
-        types = {k.split("_", 1)[1] for k in run.results}
+        types = {k.partition("_")[2] for k in run.results}
         if "step_strain" in types or ("relax" in types and not types & set(SHEAR)):
             info.kinds.add("static")
         info.kinds |= types & set(SHEAR)
@@ -993,7 +996,8 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
             else:
                 aP.loglog(sp.f, sp.psd, lw=0.6, color=col, alpha=0.8, label=lab)
                 fb = np.geomspace(*sp.band, 20)
-                aP.loglog(fb, sp.line(fb), "--", color="tab:red", lw=1.4,
+                aP.loglog(fb, sp.line(fb), "--", color="tab:red" if col == "k" else col,
+                          lw=1.4,
                           label=f"fit: eta = {sp.eta:.2f} ± {sp.eta_err:.2f}")
         aZ.set_ylabel("Z")
         aS.set_ylabel("sigma (shear stress on top wall)")
@@ -1011,25 +1015,37 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
             if ax.get_legend_handles_labels()[0]:
                 ax.legend(fontsize=7)
     if several_v:
-        ax = axes[-1][0]
-        for n in nus:
-            pts = sorted((t["velocity"], t["sigma_mean"], t["sigma_sem"]) for t in table
-                         if round(t["nu_mean"], 3) == n)
-            if len(pts) > 1:
+        zero = []
+        for ax, key, name in ((axes[-1][0], "sigma", "<sigma>"), (axes[-1][1], "N", "<N>")):
+            for n in nus:
+                pts = sorted((t["velocity"], t[f"{key}_mean"], t[f"{key}_sem"])
+                             for t in table if round(t["nu_mean"], 3) == n)
+                if len(pts) < 2:
+                    continue
                 v, m, e = map(np.array, zip(*pts))
-                ax.errorbar(v, np.abs(m), yerr=e, fmt="o-", ms=4, capsize=2,
-                            label=f"nu = {n:.3f}")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("shear velocity v")
-        ax.set_ylabel("<sigma>")
-        ax.set_title("mean shear stress against velocity (v^2 guide dotted)", fontsize=9)
-        vv = np.geomspace(min(velocities), max(velocities), 10)
-        ax.legend(fontsize=7)
-        lo, _ = ax.get_ylim()
-        ax.plot(vv, lo * 2 * (vv / vv[0]) ** 2, ":", color="0.4")
-        for ax in axes[-1][1:]:
-            ax.set_visible(False)
+                pos = m > 0
+                if not pos.all():
+                    zero.append(f"{name} at nu = {n:.3f}, v = "
+                                + ", ".join(f"{x:g}" for x in v[~pos]))
+                if pos.sum() >= 1:
+                    line = ax.errorbar(v[pos], m[pos], yerr=e[pos], fmt="o-", ms=4,
+                                       capsize=2, label=f"nu = {n:.3f}")
+                    if pos.sum() >= 2:   # a v^2 guide through the slowest point
+                        vv = np.geomspace(v[pos][0], v[pos][-1], 10)
+                        ax.plot(vv, m[pos][0] * (vv / vv[0]) ** 2, ":",
+                                color=line[0].get_color(), lw=0.9)
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_xlabel("shear velocity v")
+            ax.set_ylabel(name)
+            ax.set_title(f"{name} against v (dotted: ∝ v^2 from the slowest run)", fontsize=9)
+            ax.grid(alpha=0.3, which="both")
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=7)
+        axes[-1][2].set_visible(False)
+        if zero:
+            notes.append("Fig. 3: zero mean stress (not on the log axes): " +
+                         "; ".join(zero))
     else:
         notes.append("Fig. 3: one shear velocity per solid fraction, so no mean-stress "
                      "against velocity panel.")
@@ -1121,6 +1137,23 @@ def _pm(v, e, nd=3):
     return f"{_f(v, nd)} ± {_f(e, nd)}" if e is not None and np.isfinite(e) else _f(v, nd)
 
 
+_LABELS = {}
+
+
+def _set_labels(paths):
+    """Short names of run directories for tables: the basename, or parent/basename where
+    basenames repeat (the same point in two sweeps)."""
+    _LABELS.clear()
+    base = [os.path.basename(p) for p in paths]
+    for p, b in zip(paths, base):
+        _LABELS[p] = b if base.count(b) == 1 else os.path.join(
+            os.path.basename(os.path.dirname(p)), b)
+
+
+def _label(path):
+    return _LABELS.get(path, os.path.basename(path))
+
+
 def _md_table(header, rows):
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
@@ -1137,6 +1170,7 @@ def report(dirs, out_dir, n_boot=100):
     out.mkdir(parents=True, exist_ok=True)
     notes = []
     runs = load_runs(dirs, warn=notes.append)
+    _set_labels([r.path for r in runs])
     md = ["# mpigran report", "",
           f"{len(runs)} run(s) from: " + ", ".join(f"`{d}`" for d in dirs), ""]
     kinds = {k: sum(k in r.kinds for r in runs)
@@ -1184,7 +1218,7 @@ def report(dirs, out_dir, n_boot=100):
         md.append(_md_table(
             ["run", "mu", "nu", "v", "strain", "<Z> ± std", "<sigma> ± sem", "<N> ± sem",
              "eta ± err", "band (1/t0)"],
-            [[os.path.basename(t["path"]), _f(t["mu"], 2), _f(t["nu_mean"], 4),
+            [[_label(t["path"]), _f(t["mu"], 2), _f(t["nu_mean"], 4),
               f"{t['velocity']:g}", _f(t.get("strain_end", np.nan), 3),
               _pm(t["Z_mean"], t["Z_std"], 2), _pm(t["sigma_mean"], t["sigma_sem"]),
               _pm(t["N_mean"], t["N_sem"]),
@@ -1207,7 +1241,7 @@ def report(dirs, out_dir, n_boot=100):
             ["run", "mu", "v", "N applied", "<N> measured", "strain", "nu range in stage",
              "<nu> ± std", "sem(nu)", "nu drift", "<Z> ± std", "<Z_nr>", "paper <nu>",
              "paper <Z>"],
-            [[os.path.basename(t["path"]), _f(t["mu"], 2), f"{t['velocity']:g}",
+            [[_label(t["path"]), _f(t["mu"], 2), f"{t['velocity']:g}",
               f"{t['N_applied']:g}", _f(t["N_mean"]), _f(t.get("strain_end", np.nan), 3),
               f"{_f(t.get('nu_min', np.nan), 3)}–{_f(t.get('nu_max', np.nan), 3)}",
               _pm(t["nu_mean"], t["nu_std"], 4), _f(t["nu_sem"], 4),
@@ -1220,7 +1254,7 @@ def report(dirs, out_dir, n_boot=100):
         bad = [t for t in cf if not t.get("steady", False)]
         if bad:
             notes.append(f"{len(bad)} CFBC run(s) not steady in the averaging window: " +
-                         ", ".join(f"`{os.path.basename(t['path'])}` (nu "
+                         ", ".join(f"`{_label(t['path'])}` (nu "
                                    f"{t['nu_start']:.3f} at the first shear row, "
                                    f"{t['nu_min']:.3f}–{t['nu_max']:.3f} over the stage)"
                                    for t in bad[:8]))
@@ -1320,7 +1354,7 @@ def _static_md(rows, fits):
     nc = [r for r in rows if not r["converged"]]
     if nc:
         md.append(f"{len(nc)} static run(s) did not reach the relaxation threshold "
-                  "(`converged = false`): " + ", ".join(f"`{os.path.basename(r['path'])}`"
+                  "(`converged = false`): " + ", ".join(f"`{_label(r['path'])}`"
                                                         for r in nc[:10]))
         md.append("")
     loose = [r for r in rows if np.isfinite(r["Z_step"]) and r["Z"] > 0.5 and
@@ -1329,14 +1363,14 @@ def _static_md(rows, fits):
         md.append(f"{len(loose)} static run(s) end relax with Z > 0.5 but lose almost all "
                   "their contacts in the step strain (contacts of vanishing overlap in an "
                   "unjammed packing, Z_nr = 0, N ≈ 0): " +
-                  ", ".join(f"`{os.path.basename(r['path'])}` (Z {r['Z']:.2f} -> "
+                  ", ".join(f"`{_label(r['path'])}` (Z {r['Z']:.2f} -> "
                             f"{r['Z_step']:.2f}, N {r['N']:.1e})" for r in loose[:8]))
         md.append("")
     neg = [r for r in rows if np.isfinite(r["G"]) and r["G"] < 0 and r["Z_nr"] > 0]
     if neg:
         md.append(f"{len(neg)} rigid packing(s) (Z_nr > 0) with G < 0, i.e. the step's "
                   "stress change is below the relaxation's residual stress (relax deeper, "
-                  "`ke_threshold`): " + ", ".join(f"`{os.path.basename(r['path'])}` "
+                  "`ke_threshold`): " + ", ".join(f"`{_label(r['path'])}` "
                                                   f"(G {r['G']:.3g})" for r in neg[:8]))
         md.append("")
     return md

@@ -1,0 +1,76 @@
+"""The paper's static sweep (Figure 2): compact -> relax -> step strain at each solid
+fraction, for mu = 0 and 0.5, 12x12 and 24x24 grains, several seeds; then the report
+(Z, N, G against nu with the power-law and jump fits of nu_c and alpha).
+
+    nice -n 19 python jobs/paper/sweep_static.py --reduced --out runs/static_reduced
+    nice -n 19 python jobs/paper/sweep_static.py --out runs/static          # hours
+
+Resumable: points whose run.h5 has a /results/<i>_step_strain group are skipped.
+
+Both relaxations stop at a kinetic energy per grain of 1e-20 (``--ke-threshold``), not
+the scene default 1e-14: at 1e-14 the residual shear stress of a relaxed frictionless
+packing (~4e-7) exceeds the stress of the step itself (G eps ~ 3e-7 at eps = 1e-5), and
+G came out negative for a dense frictionless packing (nu = 0.90: -0.042 at 1e-14, +0.117
+at 1e-20). The deeper threshold costs about twice the relaxation steps.
+"""
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from sweeplib import Point, common_args, fmt, main_common, run_points  # noqa: E402,F401
+
+SCENE = "static_12x12.toml"
+
+FULL = {
+    # the paper's range 0.75..0.96, with half steps where the two transitions lie
+    "nu": sorted({round(0.75 + 0.01 * k, 3) for k in range(22)} |
+                 {0.795, 0.805, 0.815, 0.825, 0.835, 0.845}),
+    "mu": (0.0, 0.5),
+    "n_side": (12, 24),
+    "seeds": (1, 2, 3, 4, 5),
+}
+REDUCED = {
+    "nu": (0.78, 0.80, 0.82, 0.84, 0.86, 0.90),
+    "mu": (0.0, 0.5),
+    "n_side": (12,),
+    "seeds": (1, 2),
+}
+
+
+KE_THRESHOLD = 1e-20
+
+
+def point(nu, mu, n_side, seed, ke_threshold=KE_THRESHOLD):
+    return Point(name=f"n{n_side}_mu{fmt(mu)}_nu{nu:.3f}_s{seed}", scene=SCENE,
+                 overrides=[f"grains.n_side={n_side}", f"grains.seed={seed}",
+                            f"contact.mu={mu}", f"box.solid_fraction={nu}",
+                            f"stages.1.ke_threshold={ke_threshold}",
+                            f"stages.2.ke_threshold={ke_threshold}"],
+                 done="step_strain")
+
+
+def points(spec, ke_threshold=KE_THRESHOLD):
+    # big boxes first, so the pool does not end on one long run
+    return [point(nu, mu, n, s, ke_threshold) for n in sorted(spec["n_side"], reverse=True)
+            for mu in spec["mu"] for nu in spec["nu"] for s in spec["seeds"]]
+
+
+def main(argv=None):
+    ap = common_args(__doc__.splitlines()[0], "runs/sweep_static")
+    ap.add_argument("--nu", type=float, nargs="+", help="solid fractions (override)")
+    ap.add_argument("--mu", type=float, nargs="+", help="friction coefficients (override)")
+    ap.add_argument("--n-side", type=int, nargs="+", help="box sizes (override)")
+    ap.add_argument("--seeds", type=int, nargs="+", help="seeds (override)")
+    ap.add_argument("--ke-threshold", type=float, default=KE_THRESHOLD,
+                    help=f"kinetic energy per grain ending both relaxations ({KE_THRESHOLD})")
+    args = ap.parse_args(argv)
+    spec = dict(REDUCED if args.reduced else FULL)
+    for key, val in (("nu", args.nu), ("mu", args.mu), ("n_side", args.n_side),
+                     ("seeds", args.seeds)):
+        if val:
+            spec[key] = tuple(val)
+    return main_common(args, points(spec, args.ke_threshold))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,130 @@
+"""mpigran.analysis: the fits recover known nu_c and alpha, spectrum slopes of known
+processes, and a tiny static sweep goes through ``report`` end to end."""
+import importlib.util
+import math
+import os
+
+import numpy as np
+import pytest
+
+from mpigran import analysis
+from mpigran.analysis import (bootstrap, fit_jump, fit_power_law, fit_proportional,
+                              spectrum_slope)
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+NU = np.round(np.arange(0.75, 0.9601, 0.01), 3)
+
+
+def synthetic(nu_c, alpha, A, Z_c=0.0, seeds=3, noise=0.05, seed=0):
+    rng = np.random.default_rng(seed)
+    nu = np.repeat(NU, seeds)
+    above = nu >= nu_c
+    Z = np.where(above, Z_c + A * np.clip(nu - nu_c, 0, None) ** alpha, 0.0)
+    return nu, Z + above * rng.normal(0.0, noise, nu.size)
+
+
+@pytest.mark.parametrize("nu_c, alpha, A", [(0.83, 0.5, 6.0), (0.805, 0.3, 5.0),
+                                            (0.8125, 0.8, 12.0)])
+def test_power_law_recovers_nu_c_and_alpha(nu_c, alpha, A):
+    nu, Z = synthetic(nu_c, alpha, A)
+    f = fit_power_law(nu, Z)
+    # noise 0.05 on Z ~ 1..3 with 3 seeds x 22 points: a few 1e-3 in nu_c, ~0.05 in alpha
+    assert abs(f.nu_c - nu_c) < 0.004
+    assert abs(f.alpha - alpha) < 0.1
+    assert abs(f.A - A) < 0.25 * A
+    assert 0 < f.nu_c_err < 0.01 and 0 < f.alpha_err < 0.1
+    # the covariance errors are honest: the truth lies within ~4 of them
+    assert abs(f.nu_c - nu_c) < 4 * f.nu_c_err + 1e-4
+    np.testing.assert_allclose(f(np.array([nu_c - 0.01])), 0.0)
+
+
+def test_power_law_without_noise_is_exact():
+    nu = NU
+    Z = 6.0 * np.clip(nu - 0.83, 0, None) ** 0.5
+    f = fit_power_law(nu, Z)
+    assert abs(f.nu_c - 0.83) < 2e-4 and abs(f.alpha - 0.5) < 5e-3
+
+
+def test_jump_form_recovers_the_jump():
+    nu_c, Z_c, A, alpha = 0.8125, 3.4, 10.0, 0.7
+    nu, Z = synthetic(nu_c, alpha, A, Z_c=Z_c)
+    f = fit_jump(nu, Z)
+    # the data only bracket nu_c: it must fall between the two sampled nu around it
+    assert f.bracket == (0.81, 0.82)
+    assert 0.81 < f.nu_c <= 0.82 and math.isclose(f.nu_c_err, 0.005, rel_tol=1e-9)
+    assert abs(f.Z_c - Z_c) < 0.4
+    assert abs(f.alpha - alpha) < 0.25
+    assert f(np.array([0.80]))[0] == 0.0 and f(np.array([0.9]))[0] > Z_c
+    # the paper's form fitted to the same data puts nu_c at the jump with a small alpha
+    p = fit_power_law(nu, Z)
+    assert 0.805 < p.nu_c < 0.82 and p.alpha < alpha
+
+
+def test_bootstrap_over_seeds():
+    nu, Z = synthetic(0.83, 0.5, 6.0, seeds=4)
+    b = bootstrap(fit_power_law, nu, Z, n_boot=40, polish=False)
+    assert b["_mode"] == "seeds within nu" and b["_n"] >= 30
+    assert 0 < b["nu_c"] < 0.01 and 0 < b["alpha"] < 0.1
+    one = bootstrap(fit_power_law, NU, 6.0 * np.clip(NU - 0.83, 0, None) ** 0.5,
+                    n_boot=20, polish=False)
+    assert one["_mode"] == "points"
+
+
+def test_fit_proportional():
+    x = np.linspace(0, 1, 20)
+    c, err, r2 = fit_proportional(x, 2.5 * x)
+    assert math.isclose(c, 2.5) and err < 1e-12 and math.isclose(r2, 1.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_spectrum_slope_white_noise_and_random_walk(seed):
+    x = np.random.default_rng(seed).normal(size=8192)
+    white = spectrum_slope(x, dt=4.75)
+    walk = spectrum_slope(np.cumsum(x), dt=4.75)
+    # Welch over ~64 segments: the binned log-spectrum scatters by ~0.05 in slope
+    assert abs(white.eta) < 0.2
+    assert abs(walk.eta + 2.0) < 0.2
+    assert walk.band[0] < walk.band[1] <= 0.5 / 4.75
+    assert white.f.shape == white.psd.shape
+
+
+def test_spectrum_needs_samples():
+    with pytest.raises(ValueError):
+        spectrum_slope(np.zeros(10), 1.0)
+
+
+def _sweep_module():
+    path = os.path.join(ROOT, "jobs", "paper", "sweep_static.py")
+    spec = importlib.util.spec_from_file_location("sweep_static", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_reduced_static_sweep_through_report(tmp_path):
+    """12x12 frictionless packings at four solid fractions, one seed, each run serial in
+    this process, then the report: figures exist and nu_c lies in a physical band."""
+    sweep = _sweep_module()
+    spec = {"nu": (0.78, 0.82, 0.86, 0.90), "mu": (0.0,), "n_side": (12,), "seeds": (1,)}
+    pts = sweep.points(spec)
+    root = tmp_path / "sweep"
+    ran, skipped, failed = sweep.run_points(pts, str(root), in_process=True,
+                                            log=lambda m: None)
+    assert not failed and len(ran) == 4
+    # resumable: a second call finds every point finished
+    ran2, skipped2, _ = sweep.run_points(pts, str(root), in_process=True, log=lambda m: None)
+    assert ran2 == [] and len(skipped2) == 4
+
+    out = tmp_path / "report"
+    res = analysis.report([str(root)], str(out), n_boot=20)
+    assert (out / "fig2_static.png").stat().st_size > 10_000
+    assert (out / "summary.md").is_file()
+    fits = res["fits"]
+    pw = fits[(0.0, "12x12")]["power"]
+    assert 0.78 < pw.nu_c < 0.9, pw
+    rows = analysis.static_table(res["runs"])
+    dense = max(rows, key=lambda r: r["nu"])
+    assert dense["Z"] > 3.0 and dense["G"] > 0 and dense["N"] > 0
+    text = (out / "summary.md").read_text()
+    assert "0.83 ± 0.01" in text            # the paper's value beside ours
+    assert "Fig. 1 skipped" in text and "Fig. 4 skipped" in text
