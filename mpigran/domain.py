@@ -179,21 +179,25 @@ class StripDomain:
             lo = keys // KEY_SHIFT
             hi = keys - lo * KEY_SHIFT
             hk = np.isin(lo, gid) | np.isin(hi, gid)
-            out[r] = (g.ids[sel].copy(), g.G[sel].copy(), g.C[sel].copy(), keys[hk], s[hk])
+            out[r] = (g.ids[sel].copy(), g.G[sel].copy(), g.C[sel].copy(), e.F[sel].copy(),
+                      keys[hk], s[hk])
         self.migrated += int(away.sum())
         stay = np.nonzero(~away)[0]
         g.G[:stay.size] = g.G[stay]
         g.C[:stay.size] = g.C[stay]
+        e.F[:stay.size] = e.F[stay]
         g.ids[:stay.size] = g.ids[stay]
         g.n_own = stay.size
         g.n_ghost = 0
         received = self._exchange(out)
         allk, alls = [keys], [s]
-        for ids, G, C, hk, hs in received:
+        for ids, G, C, F, hk, hs in received:
             m = ids.size
             g.ensure_capacity(g.n_own + m)
+            e.ensure_force_capacity()
             g.G[g.n_own:g.n_own + m] = G
             g.C[g.n_own:g.n_own + m] = C
+            e.F[g.n_own:g.n_own + m] = F
             g.ids[g.n_own:g.n_own + m] = ids
             g.n_own += m
             allk.append(hk)

@@ -158,20 +158,13 @@ class Engine:
             w.state[:, K.WOFFREF] = w.state[:, K.WOFF]
         if self.domain is not None:
             history = self.domain.migrate(self, history)
-        if self.F.shape[0] < g.ids.size:
-            F = np.zeros((g.ids.size, K.NF))
-            F[:self.F.shape[0]] = self.F
-            self.F = F
-        # forces stay with their grains (they matter when a rebuild is asked for between
-        # two advances on one rank; inside ``advance`` a rebuild is always followed by new
-        # forces, and after migration only ``prime`` can tell a newcomer's force)
+        self.ensure_force_capacity()
+        # F travels with its grains: it holds their energy audit, and their forces matter
+        # when a rebuild is asked for between two advances
         g.permute_owned(owned_order(g.C, g.ids, g.n_own, self.prm), self.F)
         if self.domain is not None:
             self.domain.borders(self)
-        if self.F.shape[0] < g.ids.size:
-            F = np.zeros((g.ids.size, K.NF))
-            F[:self.F.shape[0]] = self.F
-            self.F = F
+        self.ensure_force_capacity()
         xo, width, periodic = self._strip_geometry()
         self.pa, self.pb = find_pairs(g.G, g.C, g.ids, g.n_own, g.n_tot, self.prm, self.skin,
                                       xo, width, periodic)
@@ -204,6 +197,13 @@ class Engine:
                 "neighbour-list rebuild (a grain moved farther than skin/2)")
         self.rebuilds += 1
 
+    def ensure_force_capacity(self):
+        cap = self.grains.ids.size
+        if self.F.shape[0] < cap:
+            F = np.zeros((cap, K.NF))
+            F[:self.F.shape[0]] = self.F
+            self.F = F
+
     # ---- stepping ------------------------------------------------------------------
     def forces(self, advance_history=True):
         g, w = self.grains, self.walls
@@ -217,8 +217,10 @@ class Engine:
 
     def prime(self):
         """Forces and torques of the current state, without moving anything and without
-        advancing the shear histories."""
+        advancing the shear histories or the energy audit."""
+        audit = self.F[:, K.A_DAMP:K.A_VISC + 1].copy()
         self.forces(advance_history=False)
+        self.F[:, K.A_DAMP:K.A_VISC + 1] = audit
         g = self.grains
         close_step(g.G, self.F, g.C, g.n_own, self.prm, self.frictional, False, False)
 

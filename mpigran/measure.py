@@ -35,7 +35,8 @@ def energies(engine, world):
     contacts_cache = _contacts(engine)
     ke = world.exact_sum(kinetic(g.G, g.C, g.n_own))
     el = world.exact_sum(contacts_cache[5])
-    losses = [world.exact_sum(g.ccol(col)) for col in
+    n = g.n_own
+    losses = [world.exact_sum(engine.F[:n, col]) for col in
               (K.A_DAMP, K.A_FRIC, K.A_VISC, K.A_OPEN)]
     return (ke, el, *losses), contacts_cache
 

@@ -47,7 +47,9 @@ def test_grain_outside_the_walls_is_reported_not_lost(tmp_path):
     g = sim.engine.grains
     g.G[5, K.Y] = sim.engine.walls.state[0, K.WY] - 3.0
     gid = int(g.ids[5])
-    with pytest.raises(SimulationError, match=rf"{gid}.*left the space between the walls"):
+    # caught by the jump check of the next list build or by the check at the next output
+    with pytest.raises(SimulationError,
+                       match=rf"{gid}\D.*(left the space between the walls|farther than)"):
         sim.run()
     sim.close()
 

@@ -10,7 +10,7 @@ wherever it is evaluated and a grain's force the same sum.
 import numpy as np
 from numba import njit
 
-from .layout import (X, Y, VX, VY, W, R, IM, FX, FY, TQ, FDAMP, FFRIC, FOPEN,
+from .layout import (X, Y, VX, VY, W, R, IM, FX, FY, TQ, FDAMP, FFRIC, FOPEN, N_STEP_ACC,
                      WY, WVX, WVY, WOFF, P_KN, P_KS, P_GAMMA, P_MU, P_CLAMP,
                      P_DT, P_L, P_WALLR)
 from .exact import fix_add
@@ -40,8 +40,9 @@ def _tangential(s, vt, fn, ks, mu_over_ks, dt):
 
 @njit(cache=True, error_model="numpy")
 def clear_forces(F, n):
+    """Clear the per-step accumulators (not the cumulative audit)."""
     for i in range(n):
-        for c in range(F.shape[1]):
+        for c in range(N_STEP_ACC):
             F[i, c] = 0.0
 
 

@@ -8,8 +8,8 @@ step a grain leaves it, and the displacement check for the neighbour list.
 """
 from numba import njit
 
-from .layout import (X, Y, VX, VY, W, R, IM, II, FX, FY, TQ, FDAMP, FFRIC, FOPEN, M, XREF,
-                     YREF, A_DAMP, A_FRIC, A_OPEN, A_VISC, P_DT, P_L, P_VISC,
+from .layout import (X, Y, VX, VY, W, R, IM, II, FX, FY, TQ, M, XREF,
+                     YREF, A_VISC, P_DT, P_L, P_VISC,
                      WY, WVX, WVY, WOFF, WMASS, WMODE, WNSTRESS, WFX, WFY, WYREF, WOFFREF,
                      WWORK, FREE_X, CFBC)
 
@@ -37,7 +37,7 @@ def _drift(G, C, i, vx, vy, dt, L):
 @njit(cache=True, error_model="numpy")
 def close_step(G, F, C, n_own, prm, frictional, fused, kick):
     """Turn the accumulated contact forces into totals (contacts, then the background
-    viscous force), book this step's dissipation, close the step with a half kick and, if
+    viscous force, whose loss it books), close the step with a half kick and, if
     ``fused``, open the next (half kick, drift, wrap). Returns the largest squared
     displacement since the last build (0 unless fused). ``kick=False`` only forms the
     totals (the start of a run)."""
@@ -56,7 +56,7 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick):
             fx -= cm * vx
             fy -= cm * vy
             if kick:
-                C[i, A_VISC] += cm * (vx * vx + vy * vy) * dt
+                F[i, A_VISC] += cm * (vx * vx + vy * vy) * dt
         F[i, FX] = fx
         F[i, FY] = fy
         tq = 0.0
@@ -71,14 +71,10 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick):
                 ci = c / G[i, II]
                 tq -= ci * w
                 if kick:
-                    C[i, A_VISC] += ci * w * w * dt
+                    F[i, A_VISC] += ci * w * w * dt
             F[i, TQ] = tq
         if not kick:
             continue
-        C[i, A_DAMP] += F[i, FDAMP]
-        if frictional:
-            C[i, A_FRIC] += F[i, FFRIC]
-            C[i, A_OPEN] += F[i, FOPEN]
         im = G[i, IM]
         vx = vx + h * fx * im
         vy = vy + h * fy * im

@@ -1,9 +1,8 @@
 """Column indices of the grain stores shared by all kernels.
 
-Grains live in three row-per-grain float64 arrays of eight columns (64 bytes, one cache
-line per grain): ``G`` the fields a pair reads for both its grains, ``F`` what a pair
-adds to both its grains (force, the sum of tangential forces, this step's dissipation),
-``C`` the rest. The pair loop visits grains in neighbour order, not memory order, so
+Grains live in three row-per-grain float64 arrays: ``G`` the fields a pair reads for both
+its grains and ``F`` what a pair adds to both (eight columns, 64 bytes, one cache line
+per grain each), ``C`` the rest. The pair loop visits grains in neighbour order, not memory order, so
 one line per grain beats one row per field. A permutation or a migration moves a grain
 with one fancy index. Module-level integers are compile-time constants to numba.
 """
@@ -11,17 +10,21 @@ with one fancy index. Module-level integers are compile-time constants to numba.
 # G: read by the pair loop
 X, Y, VX, VY, W, R, IM, II = range(8)
 NG = 8
-# F: accumulated by the pair loop each step. FT is the sum of the tangential forces
-# (the torque is -R FT); FDAMP, FFRIC, FOPEN this step's dashpot loss, slip loss and the
-# spring energy dropped by contacts that opened, half of each pair's to each grain.
-# After the closing half kick FX, FY, TQ hold the total force and torque.
-FX, FY, TQ, FDAMP, FFRIC, FOPEN = range(6)
+# F: what the pair loop adds to both grains of a pair. FX, FY, FT (the sum of tangential
+# forces; the torque is -R FT) are cleared every step, and after the closing half kick
+# hold the total force and torque (TQ). A_DAMP, A_FRIC, A_OPEN, A_VISC are the grain's
+# cumulative energy audit: dashpot loss, slip loss, spring energy dropped by contacts that
+# opened (half of each pair's to each grain) and background viscous loss. They travel
+# with the grain; keeping them in F spares the integrator a write to C every step.
+FX, FY, TQ, A_DAMP, A_FRIC, A_OPEN, A_VISC = range(7)
 NF = 8
-# C: mass, position at the last neighbour-list build, and the cumulative energy audit
-# (it travels with the grain)
-M, XREF, YREF, A_DAMP, A_FRIC, A_OPEN, A_VISC = range(7)
-NC = 8
+N_STEP_ACC = 3          # FX, FY, TQ: cleared before each force evaluation
+FDAMP, FFRIC, FOPEN = A_DAMP, A_FRIC, A_OPEN
 AUDIT_COLS = (A_DAMP, A_FRIC, A_OPEN, A_VISC)
+# C: mass and position at the last neighbour-list build (read every step, written at
+# builds)
+M, XREF, YREF = range(3)
+NC = 4
 
 # wall state vector: one row per wall (0 bottom, 1 top). WFX, WFY: force of the grains
 # on the wall (globally, exactly summed); WYREF, WOFFREF: position at the last
