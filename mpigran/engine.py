@@ -18,7 +18,7 @@ from .kernels.integrate import close_step
 from .kernels.contact import affine_shear as _affine_shear
 from .kernels.neighbors import (KEY_SHIFT, find_pairs, find_wall_pairs, owned_order,
                                 nonzero_history,
-                                history_table, lookup_history)
+                                history_table, lookup_history, max_jump2)
 
 
 class SimulationError(RuntimeError):
@@ -143,12 +143,14 @@ class Engine:
         g, w = self.grains, self.walls
         if not from_refs:
             n = g.n_own
-            dx = g.G[:n, K.X] - g.C[:n, K.XREF]
-            dx -= self.L * np.rint(dx / self.L)
-            dy = g.G[:n, K.Y] - g.C[:n, K.YREF]
-            far = dx * dx + dy * dy > self.prm[K.P_CELL] ** 2
-            bad = far.any() if self.domain is None else self.domain.world.any(far.any())
-            if bad:
+            jump = max_jump2(g.G, g.C, n, self.L) > self.prm[K.P_CELL] ** 2
+            if self.domain is not None:
+                jump = self.domain.world.any(jump)
+            if jump:
+                dx = g.G[:n, K.X] - g.C[:n, K.XREF]
+                dx -= self.L * np.rint(dx / self.L)
+                dy = g.G[:n, K.Y] - g.C[:n, K.YREF]
+                far = dx * dx + dy * dy > self.prm[K.P_CELL] ** 2
                 raise SimulationError(
                     f"step {self.step}: grain(s) {g.ids[:n][far][:5].tolist()} moved "
                     "farther than a neighbour cutoff since the last neighbour-list build")

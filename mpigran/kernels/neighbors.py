@@ -243,17 +243,51 @@ def owned_order(C, ids, n_own, prm):
     return np.argsort(order_keys(C, ids, n_own, prm))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def _lower_bound(a, lo, hi, v):
+    """First index in [lo, hi) of sorted a with a[index] >= v."""
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if a[mid] < v:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 def find_wall_pairs(G, C, n_own, wgx, wstart, wids, Wst, L, rw, skin):
+    """Candidate contacts of owned grains with wall grains (see ``_wall_pairs``)."""
+    cap = 2 * wgx.size + 16
+    while True:
+        wi = np.empty(cap, np.int64)
+        wk = np.empty(cap, np.int64)
+        n = _wall_pairs(G, C, n_own, wgx, wstart, wids, Wst, L, rw, skin, wi, wk)
+        if n <= cap:
+            return wi[:n], wk[:n]
+        cap = n
+
+
+@njit(cache=True)
+def _wall_pairs(G, C, n_own, wgx, wstart, wids, Wst, L, rw, skin, wi, wk):
     """Candidate contacts of owned grains with wall grains from reference positions,
     grouped by grain in memory order and by wall id within a grain; wall grains of side
-    s are [wstart[s], wstart[s+1]). Returns (wi, wk)."""
+    s are [wstart[s], wstart[s+1]). A side's grains are looked up in a window of their
+    base x sorted once, so the cost grows with the grains near the walls, not with their
+    product with the wall length. Fills wi, wk up to their size and returns the number of
+    candidates (the caller retries if it is larger)."""
     nwall = wgx.size
-    cap = 2 * nwall + 16
-    wi = np.empty(cap, np.int64)
-    wk = np.empty(cap, np.int64)
+    sx = np.empty(nwall)
+    sj = np.empty(nwall, np.int64)
+    for side in range(wstart.size - 1):
+        lo = wstart[side]
+        hi = wstart[side + 1]
+        order = np.argsort(wgx[lo:hi]) + lo
+        for t in range(hi - lo):
+            sj[lo + t] = order[t]
+            sx[lo + t] = wgx[order[t]]
+    cap = wi.size
     nwp = 0
-    cand = np.empty(nwall, np.int64)
+    cand = np.empty(nwall + 1, np.int64)
     for i in range(n_own):
         ri = G[i, R] + rw + skin
         nc = 0
@@ -261,29 +295,39 @@ def find_wall_pairs(G, C, n_own, wgx, wstart, wids, Wst, L, rw, skin):
             dy = C[i, YREF] - Wst[side, WYREF]
             if abs(dy) >= ri:
                 continue
-            for j in range(wstart[side], wstart[side + 1]):
-                dx = C[i, XREF] - (wgx[j] + Wst[side, WOFFREF])
-                dx -= L * np.rint(dx / L)
-                if dx * dx + dy * dy < ri * ri:
-                    f = nc
-                    while f > 0 and wids[cand[f - 1]] > wids[j]:
-                        cand[f] = cand[f - 1]
-                        f -= 1
-                    cand[f] = j
-                    nc += 1
-        if nwp + nc > cap:
-            cap = 2 * cap + nc
-            wi2 = np.empty(cap, np.int64)
-            wk2 = np.empty(cap, np.int64)
-            wi2[:nwp] = wi[:nwp]
-            wk2[:nwp] = wk[:nwp]
-            wi = wi2
-            wk = wk2
+            lo = wstart[side]
+            hi = wstart[side + 1]
+            if hi == lo:
+                continue
+            # base-x window [u - ri, u + ri] around the grain's position in wall coordinates
+            u = C[i, XREF] - Wst[side, WOFFREF]
+            u -= L * np.floor(u / L)
+            for shift in (-L, 0.0, L):
+                a = _lower_bound(sx, lo, hi, u + shift - ri)
+                b = _lower_bound(sx, a, hi, u + shift + ri)
+                for t in range(a, b):
+                    j = sj[t]
+                    dx = C[i, XREF] - (wgx[j] + Wst[side, WOFFREF])
+                    dx -= L * np.rint(dx / L)
+                    if dx * dx + dy * dy < ri * ri:
+                        dup = False
+                        for f in range(nc):
+                            if cand[f] == j:
+                                dup = True
+                        if dup:
+                            continue
+                        f = nc
+                        while f > 0 and wids[cand[f - 1]] > wids[j]:
+                            cand[f] = cand[f - 1]
+                            f -= 1
+                        cand[f] = j
+                        nc += 1
         for a in range(nc):
-            wi[nwp] = i
-            wk[nwp] = cand[a]
+            if nwp < cap:
+                wi[nwp] = i
+                wk[nwp] = cand[a]
             nwp += 1
-    return wi[:nwp].copy(), wk[:nwp].copy()
+    return nwp
 
 
 @njit(cache=True)
@@ -365,12 +409,40 @@ def lookup_history(ids_a, ids_b, tk, ts, out):
 
 @njit(cache=True)
 def permute_rows(A, perm):
-    """A[:n] = A[perm] for n = perm.size, through one buffer."""
+    """A[:n] = A[perm] for n = perm.size. Between two builds few grains change places in
+    the order, so only the rows that move are copied (through a buffer)."""
     n = perm.size
-    buf = np.empty((n, A.shape[1]))
+    moved = 0
     for i in range(n):
-        for c in range(A.shape[1]):
-            buf[i, c] = A[perm[i], c]
+        if perm[i] != i:
+            moved += 1
+    if moved == 0:
+        return
+    buf = np.empty((moved, A.shape[1]))
+    k = 0
     for i in range(n):
-        for c in range(A.shape[1]):
-            A[i, c] = buf[i, c]
+        if perm[i] != i:
+            for c in range(A.shape[1]):
+                buf[k, c] = A[perm[i], c]
+            k += 1
+    k = 0
+    for i in range(n):
+        if perm[i] != i:
+            for c in range(A.shape[1]):
+                A[i, c] = buf[k, c]
+            k += 1
+
+
+@njit(cache=True)
+def max_jump2(G, C, n, L):
+    """Largest squared displacement of grains [0, n) since the last build (minimum image
+    across the seam)."""
+    m = 0.0
+    for i in range(n):
+        dx = G[i, X] - C[i, XREF]
+        dx -= L * np.rint(dx / L)
+        dy = G[i, 1] - C[i, YREF]
+        d2 = dx * dx + dy * dy
+        if d2 > m:
+            m = d2
+    return m
