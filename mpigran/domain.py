@@ -16,7 +16,7 @@ from .kernels.exact import exact_sum, exact_partials, fix_merge, fix_value, FIX_
 from .kernels import layout as K
 from .kernels.integrate import open_step, close_step, walls_open, walls_close
 from .kernels.loop import local_forces
-from .kernels.neighbors import KEY_SHIFT
+from .kernels.neighbors import id_set, keys_touching, pack_rows, unpack_rows
 
 
 class World:
@@ -93,8 +93,9 @@ class DecompositionError(ValueError):
     """A rank count the box cannot be cut into."""
 
 
-# ghost fields refreshed every step, and sent once when ghosts are chosen
-_FORWARD = np.array([K.X, K.Y, K.VX, K.VY, K.W])
+# ghost fields refreshed every step (the first columns of G: X, Y, VX, VY, W)
+_NFWD = 5
+assert (K.X, K.Y, K.VX, K.VY, K.W) == tuple(range(_NFWD))
 
 
 class StripDomain:
@@ -175,10 +176,7 @@ class StripDomain:
         out = {}
         for r in self.neighbours:
             sel = np.nonzero(dest == r)[0]
-            gid = g.ids[sel]
-            lo = keys // KEY_SHIFT
-            hi = keys - lo * KEY_SHIFT
-            hk = np.isin(lo, gid) | np.isin(hi, gid)
+            hk = keys_touching(keys, id_set(g.ids[sel]))
             out[r] = (g.ids[sel].copy(), g.G[sel].copy(), g.C[sel].copy(), e.F[sel].copy(),
                       keys[hk], s[hk])
         self.migrated += int(away.sum())
@@ -237,8 +235,10 @@ class StripDomain:
             self.recv_slices[r] = slice(start, start + m)
             start += m
         g.n_ghost = start - n
-        self._fwd_recv = {r: np.empty((sl.stop - sl.start, _FORWARD.size))
+        self._fwd_recv = {r: np.empty((sl.stop - sl.start, _NFWD))
                           for r, sl in self.recv_slices.items()}
+        self._fwd_send = {r: np.empty((self.send_idx[r].size, _NFWD))
+                          for r in self.neighbours}
 
     def _exchange(self, out):
         """Send one object to each neighbour and receive one from each (pickled: only at
@@ -251,19 +251,19 @@ class StripDomain:
 
     # ---- every step --------------------------------------------------------------------
     def forward(self, e):
-        """Refresh the ghosts' positions, velocities and spins (buffers, no pickling)."""
+        """Refresh the ghosts' positions, velocities and spins: packed by a kernel into
+        preallocated buffers, sent without pickling, received in place."""
         g = e.grains
         reqs = []
         for r in self.neighbours:
-            buf = np.ascontiguousarray(g.G[self.send_idx[r]][:, _FORWARD])
+            buf = self._fwd_send[r]
+            pack_rows(g.G, self.send_idx[r], _NFWD, buf)
             reqs.append(self.comm.Isend(buf, dest=r, tag=12))
         for r in self.neighbours:
             rb = self._fwd_recv[r]
             self.comm.Recv(rb, source=r, tag=12)
-            sl = self.recv_slices[r]
-            g.G[sl, _FORWARD[0]:_FORWARD[-1] + 1] = rb
-        from mpi4py import MPI as _M
-        _M.Request.Waitall(reqs)
+            unpack_rows(g.G, self.recv_slices[r].start, _NFWD, rb)
+        MPI.Request.Waitall(reqs)
 
     def reduce_wall_forces(self, Wst, accs):
         """Global wall forces from every rank's fixed-point accumulators: integer sums,

@@ -16,9 +16,10 @@ from .kernels.exact import FIX_LEN
 from .kernels.loop import advance as _advance, local_forces, set_wall_forces, REBUILD
 from .kernels.integrate import close_step
 from .kernels.contact import affine_shear as _affine_shear
-from .kernels.neighbors import (KEY_SHIFT, find_pairs, find_wall_pairs, owned_order,
+from .kernels.neighbors import (find_pairs, find_wall_pairs, owned_order,
                                 nonzero_history,
-                                history_table, lookup_history, max_jump2)
+                                history_table, lookup_history, max_jump2, id_set,
+                                lost_histories)
 
 
 class SimulationError(RuntimeError):
@@ -178,19 +179,14 @@ class Engine:
         lost = 0
         if self.frictional and keys.size:
             tk, ts = history_table(keys, s)
-            f1 = lookup_history(g.ids[self.pa], g.ids[self.pb], tk, ts, self.S)
-            f2 = lookup_history(g.ids[self.wi], w.ids[self.wk], tk, ts, self.WS)
+            found = np.zeros(tk.size, np.bool_)
+            f1 = lookup_history(g.ids[self.pa], g.ids[self.pb], tk, ts, self.S, found)
+            f2 = lookup_history(g.ids[self.wi], w.ids[self.wk], tk, ts, self.WS, found)
             lost = keys.size - f1 - f2
             if self.domain is not None:
                 # a rank holds histories of pairs it no longer lists; those of pairs
                 # with an owned grain must all be found again
-                lo = keys // KEY_SHIFT
-                own = g.ids[:g.n_own]
-                mine = np.isin(lo, own) | np.isin(keys - lo * KEY_SHIFT, own)
-                ka = (np.minimum(g.ids[self.pa], g.ids[self.pb]) * KEY_SHIFT
-                      + np.maximum(g.ids[self.pa], g.ids[self.pb]))
-                kw = g.ids[self.wi] * KEY_SHIFT + w.ids[self.wk]
-                lost = int((mine & ~np.isin(keys, np.concatenate([ka, kw]))).sum())
+                lost = lost_histories(tk, found, id_set(g.ids[:g.n_own]))
         if self.domain is not None and self.frictional:
             lost = int(self.domain.world.int_sum(np.array([lost]))[0])
         if lost:

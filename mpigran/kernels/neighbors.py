@@ -104,7 +104,7 @@ def find_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic):
         pb = np.empty(cap, np.int64)
         n = _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, pa, pb)
         if n <= cap:
-            return _global_order(C, ids, n_tot, prm, pa[:n], pb[:n])
+            return _global_order(C, ids, n_own, n_tot, prm, pa[:n], pb[:n])
         cap = n
 
 
@@ -194,24 +194,35 @@ def _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, pa, pb)
 
 
 @njit(cache=True)
-def _global_order(C, ids, n_tot, prm, pa, pb):
+def _global_order(C, ids, n_own, n_tot, prm, pa, pb):
     """Put pairs in the global order: by the (Z-order cell, id) key of their first grain,
     then by the id of the second."""
     key = order_keys(C, ids, n_tot, prm)
     pos = np.empty(n_tot, np.int64)
     ordered = True
-    for i in range(1, n_tot):
+    for i in range(1, n_own):
         if key[i] < key[i - 1]:
             ordered = False
             break
-    if ordered:
-        # owned grains are stored in the global order already (one rank: no ghosts)
-        for i in range(n_tot):
-            pos[i] = i
-    else:
+    if not ordered:
         order = np.argsort(key)
         for o in range(n_tot):
             pos[order[o]] = o
+    else:
+        # owned grains are stored in the global order already: merge in the few ghosts
+        gorder = np.argsort(key[n_own:]) + n_own
+        i = 0
+        j = 0
+        o = 0
+        ng = n_tot - n_own
+        while i < n_own or j < ng:
+            if j >= ng or (i < n_own and key[i] < key[gorder[j]]):
+                pos[i] = o
+                i += 1
+            else:
+                pos[gorder[j]] = o
+                j += 1
+            o += 1
     off = np.zeros(n_tot + 1, np.int64)
     for k in range(pa.size):
         off[pos[pa[k]] + 1] += 1
@@ -386,11 +397,11 @@ def history_table(keys, s):
 
 
 @njit(cache=True)
-def lookup_history(ids_a, ids_b, tk, ts, out):
-    """out[k] = s of the pair (ids_a[k], ids_b[k]) in the table, 0 if absent.
-    Returns the number found."""
+def lookup_history(ids_a, ids_b, tk, ts, out, found):
+    """out[k] = s of the pair (ids_a[k], ids_b[k]) in the table, 0 if absent; marks the
+    table slots found. Returns the number found."""
     mask = tk.size - 1
-    found = 0
+    nfound = 0
     for k in range(ids_a.size):
         a = ids_a[k]
         b = ids_b[k]
@@ -400,11 +411,63 @@ def lookup_history(ids_a, ids_b, tk, ts, out):
         while tk[h] != -1:
             if tk[h] == key:
                 v = ts[h]
-                found += 1
+                nfound += 1
+                found[h] = True
                 break
             h = (h + 1) & mask
         out[k] = v
-    return found
+    return nfound
+
+
+@njit(cache=True)
+def id_set(ids):
+    """Open-addressing hash set of non-negative ids."""
+    cap = 16
+    while cap < 2 * ids.size:
+        cap *= 2
+    t = np.full(cap, -1, np.int64)
+    mask = cap - 1
+    for v in ids:
+        h = _slot(v, mask)
+        while t[h] != -1 and t[h] != v:
+            h = (h + 1) & mask
+        t[h] = v
+    return t
+
+
+@njit(cache=True, inline="always")
+def _in_set(t, v):
+    mask = t.size - 1
+    h = _slot(v, mask)
+    while t[h] != -1:
+        if t[h] == v:
+            return True
+        h = (h + 1) & mask
+    return False
+
+
+@njit(cache=True)
+def keys_touching(keys, t):
+    """Mask of the pair keys with at least one id in the id set t."""
+    out = np.zeros(keys.size, np.bool_)
+    for k in range(keys.size):
+        lo = keys[k] // KEY_SHIFT
+        hi = keys[k] - lo * KEY_SHIFT
+        out[k] = _in_set(t, lo) or _in_set(t, hi)
+    return out
+
+
+@njit(cache=True)
+def lost_histories(tk, found, t):
+    """Table entries never found again although they involve an id of the set t."""
+    n = 0
+    for h in range(tk.size):
+        key = tk[h]
+        if key != -1 and not found[h]:
+            lo = key // KEY_SHIFT
+            if _in_set(t, lo) or _in_set(t, key - lo * KEY_SHIFT):
+                n += 1
+    return n
 
 
 @njit(cache=True)
@@ -446,3 +509,18 @@ def max_jump2(G, C, n, L):
         if d2 > m:
             m = d2
     return m
+
+
+@njit(cache=True)
+def pack_rows(A, idx, ncol, buf):
+    """buf[k] = A[idx[k], :ncol] (ghost data for a neighbour)."""
+    for k in range(idx.size):
+        for c in range(ncol):
+            buf[k, c] = A[idx[k], c]
+
+
+@njit(cache=True)
+def unpack_rows(A, start, ncol, buf):
+    for k in range(buf.shape[0]):
+        for c in range(ncol):
+            A[start + k, c] = buf[k, c]
