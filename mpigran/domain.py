@@ -179,13 +179,15 @@ class StripDomain:
             hk = keys_touching(keys, id_set(g.ids[sel]))
             out[r] = (g.ids[sel].copy(), g.G[sel].copy(), g.C[sel].copy(), e.F[sel].copy(),
                       keys[hk], s[hk])
-        self.migrated += int(away.sum())
-        stay = np.nonzero(~away)[0]
-        g.G[:stay.size] = g.G[stay]
-        g.C[:stay.size] = g.C[stay]
-        e.F[:stay.size] = e.F[stay]
-        g.ids[:stay.size] = g.ids[stay]
-        g.n_own = stay.size
+        nleave = int(away.sum())
+        self.migrated += nleave
+        if nleave:
+            stay = np.nonzero(~away)[0]
+            g.G[:stay.size] = g.G[stay]
+            g.C[:stay.size] = g.C[stay]
+            e.F[:stay.size] = e.F[stay]
+            g.ids[:stay.size] = g.ids[stay]
+            g.n_own = stay.size
         g.n_ghost = 0
         received = self._exchange(out)
         allk, alls = [keys], [s]
@@ -200,8 +202,9 @@ class StripDomain:
             g.n_own += m
             allk.append(hk)
             alls.append(hs)
-        keys, first = np.unique(np.concatenate(allk), return_index=True)
-        return keys, np.concatenate(alls)[first]
+        # a key may come twice (both grains' copies); they are equal and the history
+        # table keeps one
+        return np.concatenate(allk), np.concatenate(alls)
 
     def borders(self, e):
         """Choose the ghosts: owned grains within one cutoff of a strip edge go to that

@@ -250,8 +250,10 @@ def _global_order(C, ids, n_own, n_tot, prm, pa, pb):
 
 
 def owned_order(C, ids, n_own, prm):
-    """Permutation that puts owned grains in the global order (memory locality)."""
-    return np.argsort(order_keys(C, ids, n_own, prm))
+    """Permutation that puts owned grains in the global order (memory locality). The
+    order changes little between builds: a stable (merge) sort of nearly sorted keys is
+    close to linear."""
+    return np.argsort(order_keys(C, ids, n_own, prm), kind="stable")
 
 
 @njit(cache=True, inline="always")
@@ -380,7 +382,8 @@ def _slot(key, mask):
 
 @njit(cache=True)
 def history_table(keys, s):
-    """Open-addressing hash table of (key, s), keys unique. Returns (tkeys, ts)."""
+    """Open-addressing hash table of (key, s); a repeated key (the two grains' copies of
+    one history, equal) is stored once. Returns (tkeys, ts)."""
     cap = 16
     while cap < 2 * keys.size:
         cap *= 2
