@@ -3,17 +3,10 @@ globally and exactly by the caller)."""
 import numpy as np
 from numba import njit
 
+from .contact import seam, wall_grain_dx
+
 from .layout import (X, Y, VX, VY, W, R, M, IM, II, WY, WOFF, WVX, WVY, P_KN, P_KS,
                      P_GAMMA, P_L, P_WALLR)
-
-
-@njit(cache=True, inline="always")
-def _seam(dx, L):
-    if dx > 0.5 * L:
-        return dx - L
-    if dx < -0.5 * L:
-        return dx + L
-    return dx
 
 
 @njit(cache=True)
@@ -39,7 +32,7 @@ def contacts(G, ids, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm):
     for k in range(npair):
         a = pa[k]
         b = pb[k]
-        dx = _seam(G[a, X] - G[b, X], L)
+        dx = seam(G[a, X] - G[b, X], L)
         dy = G[a, Y] - G[b, Y]
         rs = G[a, R] + G[b, R]
         d2 = dx * dx + dy * dy
@@ -66,8 +59,7 @@ def contacts(G, ids, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm):
         i = wi[k]
         j = wk[k]
         side = wside[j]
-        dx = G[i, X] - (wgx[j] + Wst[side, WOFF])
-        dx -= L * np.rint(dx / L)
+        dx = wall_grain_dx(G[i, X], wgx[j], Wst[side, WOFF], L)
         dy = G[i, Y] - Wst[side, WY]
         rs = G[i, R] + rw
         d2 = dx * dx + dy * dy
@@ -167,7 +159,7 @@ def contact_forces(G, ids, n_own, pa, pb, S, wi, wk, WS, wgx, wside, wids, Wst, 
         b = pb[k]
         if a >= n_own:
             continue
-        dx = _seam(G[a, X] - G[b, X], L)
+        dx = seam(G[a, X] - G[b, X], L)
         dy = G[a, Y] - G[b, Y]
         rs = G[a, R] + G[b, R]
         d2 = dx * dx + dy * dy
@@ -188,8 +180,7 @@ def contact_forces(G, ids, n_own, pa, pb, S, wi, wk, WS, wgx, wside, wids, Wst, 
         i = wi[k]
         j = wk[k]
         side = wside[j]
-        dx = G[i, X] - (wgx[j] + Wst[side, WOFF])
-        dx -= L * np.rint(dx / L)
+        dx = wall_grain_dx(G[i, X], wgx[j], Wst[side, WOFF], L)
         dy = G[i, Y] - Wst[side, WY]
         rs = G[i, R] + rw
         d2 = dx * dx + dy * dy

@@ -12,19 +12,12 @@ the interrupted run was using.
 import numpy as np
 from numba import njit
 
+from .contact import seam
+
 from .layout import X, R, XREF, YREF, WY, WOFF, WYREF, WOFFREF, P_L, P_CELL, P_Y0
 
 KEY_SHIFT = np.int64(1) << np.int64(31)
 _CY_OFFSET = 1 << 20
-
-
-@njit(cache=True, inline="always")
-def _seam(dx, L):
-    if dx > 0.5 * L:
-        return dx - L
-    if dx < -0.5 * L:
-        return dx + L
-    return dx
 
 
 @njit(cache=True, inline="always")
@@ -174,7 +167,7 @@ def _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, pa, pb)
                 ghost_i = items[p] >= n_own
                 q0 = p + 1 if cc == c else start[cc]
                 for q in range(q0, start[cc + 1]):
-                    dx = _seam(xi - sx[q], L)
+                    dx = seam(xi - sx[q], L)
                     dy = yi - sy[q]
                     rc = ri + sr[q]
                     if dx * dx + dy * dy < rc * rc:
