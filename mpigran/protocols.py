@@ -110,22 +110,42 @@ class Relax(Stage):
 
 
 class StepStrain(Relax):
-    """An affine shear step x += eps (y - y_b) of grains and top wall, then relaxation
-    with both walls held; G = delta(sigma) / eps."""
+    """G = delta(sigma) / eps from a homogeneous shear step x += eps (y - y_b) of grains and
+    top wall. Both stresses come from relaxations under the same conditions, both walls
+    held: first without the step (sigma0), then after it (sigma1). Measuring sigma0 at the
+    end of a free-wall relaxation instead leaves a residual of the order of G eps at
+    eps = 1e-5 (SPEC §2 wants G independent of eps)."""
 
     def configure_walls(self, w):
         w.set_mode(0, K.HELD)
         w.set_mode(1, K.HELD)
 
     def start(self, sim, prog):
-        e = sim.engine
-        w = e.walls
-        eps = self.spec.eps
-        prog["sigma0"] = -w.state[1, K.WFX] / sim.length
         super().start(sim, prog)
-        yb = w.state[0, K.WY] + w.radius      # the bottom wall's inner tangent line
-        e.affine_shear(eps, yb)
-        e.prime()
+        prog["phase"] = "before"
+        prog["phase_start"] = 0
+
+    def finished(self, sim, prog):
+        steps = prog["steps"] - prog["phase_start"]
+        converged = steps > 0 and _ke_per_grain(sim) < self.spec.ke_threshold
+        if prog["phase"] == "before":
+            if not (converged or steps >= self.spec.max_steps):
+                return False
+            e = sim.engine
+            w = e.walls
+            prog["converged_before"] = bool(converged)
+            prog["sigma0"] = -w.state[1, K.WFX] / sim.length
+            yb = w.state[0, K.WY] + w.radius      # the bottom wall's inner tangent line
+            e.affine_shear(self.spec.eps, yb)
+            e.prime()
+            prog["phase"] = "after"
+            prog["phase_start"] = prog["steps"]
+            prog["total"] = prog["steps"] + self.spec.max_steps
+            return False
+        if converged:
+            prog["converged"] = bool(prog["converged_before"])
+            return True
+        return prog["steps"] >= prog["total"]
 
     def results(self, sim, prog, rows):
         out = super().results(sim, prog, rows)
