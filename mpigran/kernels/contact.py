@@ -145,6 +145,26 @@ def wall_grain_dx(xi, wgx_j, woff, L):
     return dx - L * np.rint(dx / L)
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def pair_gap(G, a, b, L):
+    """(dx, dy, R_a + R_b, d^2) of a pair, minimum image in x. For the loops off the hot
+    path (the force loops write it out: see ARCHITECTURE.md on numba inlining)."""
+    dx = seam(G[a, X] - G[b, X], L)
+    dy = G[a, Y] - G[b, Y]
+    rs = G[a, R] + G[b, R]
+    return dx, dy, rs, dx * dx + dy * dy
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def wall_gap(G, i, j, wgx, wside, Wst, L, rw):
+    """(dx, dy, R_i + R_wall, d^2, side) of grain i and wall grain j."""
+    side = wside[j]
+    dx = wall_grain_dx(G[i, X], wgx[j], Wst[side, WOFF], L)
+    dy = G[i, Y] - Wst[side, WY]
+    rs = G[i, R] + rw
+    return dx, dy, rs, dx * dx + dy * dy, side
+
+
 @njit(cache=True, error_model="numpy")
 def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs,
                 advance_history=True):
@@ -212,12 +232,7 @@ def affine_shear(G, n_tot, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, eps, yb,
     geometry before the step."""
     L = prm[P_L]
     for k in range(pa.size):
-        a = pa[k]
-        b = pb[k]
-        dx = seam(G[a, X] - G[b, X], L)
-        dy = G[a, Y] - G[b, Y]
-        rs = G[a, R] + G[b, R]
-        d2 = dx * dx + dy * dy
+        dx, dy, rs, d2 = pair_gap(G, pa[k], pb[k], L)
         if d2 >= rs * rs:
             continue
         ny = dy / np.sqrt(d2)
@@ -226,12 +241,7 @@ def affine_shear(G, n_tot, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, eps, yb,
     rw = prm[P_WALLR]
     for k in range(wi.size):
         i = wi[k]
-        j = wk[k]
-        side = wside[j]
-        dx = wall_grain_dx(G[i, X], wgx[j], Wst[side, WOFF], L)
-        dy = G[i, Y] - Wst[side, WY]
-        rs = G[i, R] + rw
-        d2 = dx * dx + dy * dy
+        dx, dy, rs, d2, side = wall_gap(G, i, wk[k], wgx, wside, Wst, L, rw)
         if d2 >= rs * rs:
             continue
         ny = dy / np.sqrt(d2)

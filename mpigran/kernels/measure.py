@@ -3,7 +3,7 @@ globally and exactly by the caller)."""
 import numpy as np
 from numba import njit
 
-from .contact import seam, wall_grain_dx
+from .contact import pair_gap, wall_gap
 
 from .layout import (X, Y, VX, VY, W, R, M, IM, II, WY, WOFF, WVX, WVY, P_KN, P_KS,
                      P_GAMMA, P_L, P_WALLR)
@@ -32,10 +32,7 @@ def contacts(G, ids, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm):
     for k in range(npair):
         a = pa[k]
         b = pb[k]
-        dx = seam(G[a, X] - G[b, X], L)
-        dy = G[a, Y] - G[b, Y]
-        rs = G[a, R] + G[b, R]
-        d2 = dx * dx + dy * dy
+        dx, dy, rs, d2 = pair_gap(G, a, b, L)
         if d2 >= rs * rs:
             continue
         delta = rs - np.sqrt(d2)
@@ -58,11 +55,7 @@ def contacts(G, ids, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm):
     for k in range(wi.size):
         i = wi[k]
         j = wk[k]
-        side = wside[j]
-        dx = wall_grain_dx(G[i, X], wgx[j], Wst[side, WOFF], L)
-        dy = G[i, Y] - Wst[side, WY]
-        rs = G[i, R] + rw
-        d2 = dx * dx + dy * dy
+        dx, dy, rs, d2, side = wall_gap(G, i, j, wgx, wside, Wst, L, rw)
         if d2 >= rs * rs:
             continue
         delta = rs - np.sqrt(d2)
@@ -143,7 +136,7 @@ def contact_forces(G, ids, n_own, pa, pb, S, wi, wk, WS, wgx, wside, wids, Wst, 
                    clamp):
     """Every contact once (free pairs by the rank owning their lower-id grain), with its
     normal force (spring + dashpot at the current velocities) and tangential force."""
-    from_kn = prm[P_KN]
+    kn = prm[P_KN]
     ks = prm[P_KS]
     gam = prm[P_GAMMA]
     L = prm[P_L]
@@ -159,16 +152,13 @@ def contact_forces(G, ids, n_own, pa, pb, S, wi, wk, WS, wgx, wside, wids, Wst, 
         b = pb[k]
         if a >= n_own:
             continue
-        dx = seam(G[a, X] - G[b, X], L)
-        dy = G[a, Y] - G[b, Y]
-        rs = G[a, R] + G[b, R]
-        d2 = dx * dx + dy * dy
+        dx, dy, rs, d2 = pair_gap(G, a, b, L)
         if d2 >= rs * rs:
             continue
         d = np.sqrt(d2)
         vn = ((G[a, VX] - G[b, VX]) * dx + (G[a, VY] - G[b, VY]) * dy) / d
         meff = 1.0 / (G[a, IM] + G[b, IM])
-        f = from_kn * (rs - d) - gam * meff * vn
+        f = kn * (rs - d) - gam * meff * vn
         if clamp and f < 0.0:
             f = 0.0
         ci[m] = ids[a]
@@ -179,16 +169,12 @@ def contact_forces(G, ids, n_own, pa, pb, S, wi, wk, WS, wgx, wside, wids, Wst, 
     for k in range(wi.size):
         i = wi[k]
         j = wk[k]
-        side = wside[j]
-        dx = wall_grain_dx(G[i, X], wgx[j], Wst[side, WOFF], L)
-        dy = G[i, Y] - Wst[side, WY]
-        rs = G[i, R] + rw
-        d2 = dx * dx + dy * dy
+        dx, dy, rs, d2, side = wall_gap(G, i, j, wgx, wside, Wst, L, rw)
         if d2 >= rs * rs:
             continue
         d = np.sqrt(d2)
         vn = ((G[i, VX] - Wst[side, WVX]) * dx + (G[i, VY] - Wst[side, WVY]) * dy) / d
-        f = from_kn * (rs - d) - gam * vn / G[i, IM]
+        f = kn * (rs - d) - gam * vn / G[i, IM]
         if clamp and f < 0.0:
             f = 0.0
         ci[m] = ids[i]
