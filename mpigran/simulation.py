@@ -4,7 +4,6 @@ Rank 0 writes every file; the other ranks send it their grains sorted by id, so 
 from runs on different rank counts compare directly.
 """
 import json
-import math
 import os
 import signal
 import sys
@@ -15,12 +14,11 @@ import numpy as np
 from . import __version__
 from .domain import world as _world, StripDomain
 from .engine import Engine
-from .io import RunFile, write_checkpoint, read_checkpoint, InputError
+from .io import RunFile, write_checkpoint, read_checkpoint
 from .kernels import layout as K
 from .measure import series_row, grain_area
 from .protocols import make_stage
 from .scene import parse_scene
-from .state import make_grains
 from .system import build_system
 from .walls import Walls
 
@@ -97,7 +95,6 @@ class Simulation:
             self._logf = open(os.path.join(self.out_dir, "log.txt"), "w")
         self.log(f"mpigran {__version__}: {self.scene.name}, {sysm.grains.n_own} grains, "
                  f"l = {sysm.length:.6g}, dt = {sysm.dt:.6g}, {self.world.size} rank(s)")
-        e = self.engine
         (ke, el) = self._energies0()
         self.audit_origin = (ke, el)
 

@@ -4,9 +4,8 @@ import numpy as np
 from numba import njit
 
 from .contact import pair_gap, wall_gap
-
-from .layout import (X, Y, VX, VY, W, R, M, IM, II, WY, WOFF, WVX, WVY, P_KN, P_KS,
-                     P_GAMMA, P_L, P_WALLR)
+from .layout import (Y, VX, VY, W, M, IM, II, WVX, WVY, P_KN, P_KS, P_GAMMA, P_L,
+                     P_WALLR)
 
 
 @njit(cache=True)
