@@ -130,6 +130,14 @@ def non_rattler_coordination(gid, nwall, ea, eb):
     return tot, cnt
 
 
+@njit(cache=True, inline="always")
+def _normal_force(kn, gam, meff, delta, vn, clamp):
+    f = kn * delta - gam * meff * vn
+    if clamp and f < 0.0:
+        return 0.0
+    return f
+
+
 @njit(cache=True)
 def contact_forces(G, ids, n_own, pa, pb, S, wi, wk, WS, wgx, wside, wids, Wst, prm,
                    clamp):
@@ -156,13 +164,9 @@ def contact_forces(G, ids, n_own, pa, pb, S, wi, wk, WS, wgx, wside, wids, Wst, 
             continue
         d = np.sqrt(d2)
         vn = ((G[a, VX] - G[b, VX]) * dx + (G[a, VY] - G[b, VY]) * dy) / d
-        meff = 1.0 / (G[a, IM] + G[b, IM])
-        f = kn * (rs - d) - gam * meff * vn
-        if clamp and f < 0.0:
-            f = 0.0
         ci[m] = ids[a]
         cj[m] = ids[b]
-        fn[m] = f
+        fn[m] = _normal_force(kn, gam, 1.0 / (G[a, IM] + G[b, IM]), rs - d, vn, clamp)
         ft[m] = -ks * S[k]
         m += 1
     for k in range(wi.size):
@@ -173,12 +177,9 @@ def contact_forces(G, ids, n_own, pa, pb, S, wi, wk, WS, wgx, wside, wids, Wst, 
             continue
         d = np.sqrt(d2)
         vn = ((G[i, VX] - Wst[side, WVX]) * dx + (G[i, VY] - Wst[side, WVY]) * dy) / d
-        f = kn * (rs - d) - gam * vn / G[i, IM]
-        if clamp and f < 0.0:
-            f = 0.0
         ci[m] = ids[i]
         cj[m] = wids[j]
-        fn[m] = f
+        fn[m] = _normal_force(kn, gam, 1.0 / G[i, IM], rs - d, vn, clamp)
         ft[m] = -ks * WS[k]
         m += 1
     return ci[:m].copy(), cj[:m].copy(), fn[:m].copy(), ft[:m].copy()
