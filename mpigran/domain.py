@@ -310,7 +310,8 @@ class StripDomain:
                 t2 = clock()
                 tm["halo"] += t2 - t1
             local_forces(g.G, e.F, g.n_tot, e.pa, e.pb, e.S, e.wi, e.wk, e.WS, w.gx,
-                         w.side, w.state, e.prm, e.frictional, e.accs)
+                         w.side, w.state, e.prm, e.frictional, e.accs, e.prm[K.P_DT],
+                         e.audit_rows)
             t3 = clock()
             self.reduce_wall_forces(w.state, e.accs)
             t4 = clock()

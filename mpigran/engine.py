@@ -16,7 +16,7 @@ from .kernels.exact import FIX_LEN
 from .kernels.loop import advance as _advance, local_forces, set_wall_forces, REBUILD
 from .kernels.integrate import close_step
 from .kernels.contact import affine_shear as _affine_shear
-from .kernels.neighbors import (find_pairs, find_wall_pairs, owned_order,
+from .kernels.neighbors import (find_pairs, split_radius, find_wall_pairs, owned_order,
                                 nonzero_history,
                                 history_table, lookup_history, max_jump2, id_set,
                                 lost_histories)
@@ -61,7 +61,7 @@ class Engine:
 
     def __init__(self, grains, walls, length, kn, ks, gamma, mu, dt, skin,
                  clamp_attraction=False, history=None, domain=None, rmax=None,
-                 y_origin=0.0, from_refs=False, prime=True):
+                 y_origin=0.0, from_refs=False, prime=True, audit=True):
         self.grains = grains
         self.walls = walls
         self.L = float(length)
@@ -81,6 +81,9 @@ class Engine:
         self.prm = prm
         # a frictionless scene carries no spin and no history
         self.frictional = bool(mu > 0.0 and ks > 0.0)
+        # the energy audit (dashpot, slip and opening losses) costs ~15% of the pair
+        # loop; without it numba compiles loops that skip it, trajectories unchanged
+        self.audit = bool(audit)
         self.accs = np.zeros((4, FIX_LEN), np.int64)
         self.step = 0
         self.rebuilds = 0
@@ -90,6 +93,9 @@ class Engine:
         self.S = np.zeros(0)
         self.WS = np.zeros(0)
         self.F = np.zeros((grains.ids.size, K.NF))
+        # radii never change: the neighbour search's split into small and large grains
+        # is chosen once (it changes the cost of a search, never the list)
+        self._rsplit = split_radius(grains.col(K.R), self.skin)
         if history is None:
             history = (np.zeros(0, np.int64), np.zeros(0))
         self.rebuild(history, from_refs=from_refs)
@@ -170,7 +176,7 @@ class Engine:
         self.ensure_force_capacity()
         xo, width, periodic = self._strip_geometry()
         self.pa, self.pb = find_pairs(g.G, g.C, g.ids, g.n_own, g.n_tot, self.prm, self.skin,
-                                      xo, width, periodic)
+                                      xo, width, periodic, self._rsplit)
         self.wi, self.wk = find_wall_pairs(g.G, g.C, g.n_own, w.gx, w.start, w.ids, w.state,
                                            self.L, w.radius, self.skin)
         self.S = np.zeros(self.pa.size)
@@ -203,11 +209,21 @@ class Engine:
             self.F = F
 
     # ---- stepping ------------------------------------------------------------------
+    @property
+    def audit_rows(self):
+        """What the force kernels take as their audit argument ``A``."""
+        return self.F if self.audit else None
+
     def forces(self, advance_history=True):
         g, w = self.grains, self.walls
-        local_forces(g.G, self.F, g.n_tot, self.pa, self.pb, self.S, self.wi, self.wk,
-                     self.WS, w.gx, w.side, w.state, self.prm, self.frictional, self.accs,
-                     advance_history)
+        if advance_history:
+            S, WS, dth, A = self.S, self.WS, self.prm[K.P_DT], self.audit_rows
+        else:
+            # the kernels reset and truncate the histories they are given: give copies
+            S, WS, dth, A = self.S.copy(), self.WS.copy(), 0.0, None
+        local_forces(g.G, self.F, g.n_tot, self.pa, self.pb, S, self.wi, self.wk,
+                     WS, w.gx, w.side, w.state, self.prm, self.frictional, self.accs,
+                     dth, A)
         if self.domain is None:
             set_wall_forces(w.state, self.accs)
         else:
@@ -216,9 +232,7 @@ class Engine:
     def prime(self):
         """Forces and torques of the current state, without moving anything and without
         advancing the shear histories or the energy audit."""
-        audit = self.F[:, K.A_DAMP:K.A_VISC + 1].copy()
         self.forces(advance_history=False)
-        self.F[:, K.A_DAMP:K.A_VISC + 1] = audit
         g = self.grains
         close_step(g.G, self.F, g.C, g.n_own, self.prm, self.frictional, False, False)
 
@@ -243,7 +257,7 @@ class Engine:
             done, status = _advance(g.G, self.F, g.C, g.n_own, self.pa, self.pb, self.S,
                                     self.wi, self.wk, self.WS, w.gx, w.side, w.state,
                                     self.prm, self.frictional, self.accs, remaining, phase,
-                                    self._lim2)
+                                    self._lim2, self.audit_rows)
             remaining -= done
             self.step += done
             if status == REBUILD:

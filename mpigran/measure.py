@@ -89,6 +89,9 @@ def series_row(engine, world, stage_index, strain_origin, audit_origin, area):
            "nu": area / (engine.L * h), "Z": Z, "Z_nr": znr}
     row.update(walls_row(engine))
     ke0, el0 = audit_origin
+    if not engine.audit:
+        # ``[output] energy_audit = false``: the contact losses were not accumulated
+        ld = lf = lo = math.nan
     row.update({"kinetic_energy": ke, "work_walls": work, "energy_kinetic": ke,
                 "energy_elastic": el, "loss_damping": ld, "loss_friction": lf,
                 "loss_viscous": lv, "loss_opening": lo,

@@ -132,6 +132,7 @@ class Output:
     snapshot_every: int = 0
     contacts: bool = False
     checkpoint_every: int = 0
+    energy_audit: bool = True
 
 
 @dataclass(frozen=True)
@@ -496,6 +497,7 @@ _OUTPUT = (
     ("snapshot_every", _NONNEG_INT, 0),
     ("contacts", _bool, False),
     ("checkpoint_every", _NONNEG_INT, 0),
+    ("energy_audit", _bool, True),
 )
 _TABLES = {
     "grains": _GRAINS, "contact": _CONTACT, "box": _BOX, "walls": _WALLS,

@@ -73,7 +73,7 @@ class Simulation:
         return Engine(grains, walls, length, c.kn, c.ks, c.gamma, c.mu, dt,
                       self.scene.run.skin, c.clamp_attraction, history=history,
                       domain=dom, rmax=rmax, y_origin=y0, from_refs=from_refs,
-                      prime=prime)
+                      prime=prime, audit=self.scene.output.energy_audit)
 
     def _fresh(self):
         sysm = build_system(self.scene)

@@ -16,12 +16,12 @@ def warm():
     n = 6
     x = np.linspace(1.0, 9.0, n)
     y = np.full(n, 2.0) + 0.3 * np.arange(n)
-    for mu in (0.5, 0.0):
+    for mu, audit in ((0.5, True), (0.0, True), (0.5, False), (0.0, False)):
         g = make_grains(np.arange(1, n + 1), x, y, np.full(n, 0.1), np.zeros(n), np.zeros(n),
                         np.full(n, 0.5), np.ones(n))
         walls = Walls.regular(10.0, 0.0, 5.0, 1.0, 100, 1.0)
         walls.set_mode(1, K.CFBC, vx=0.01, normal_stress=1e-3)
-        e = Engine(g, walls, 10.0, 1.0, 0.5, 1.0, mu, 0.02, 0.2, rmax=0.5)
+        e = Engine(g, walls, 10.0, 1.0, 0.5, 1.0, mu, 0.02, 0.2, rmax=0.5, audit=audit)
         e.set_damping(0.01)
         e.advance(5)
         e.affine_shear(1e-6, 0.5)

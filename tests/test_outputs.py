@@ -65,3 +65,28 @@ def test_export_xyz_and_dump(tmp_path):
         assert r.returncode == 0, r.stderr
         text = (tmp_path / "r" / name).read_text()
         assert text.count("64\n") >= 2 or text.count("ITEM: NUMBER OF ATOMS\n64") >= 2
+
+
+AUDIT_SERIES = ("loss_damping", "loss_friction", "loss_opening", "audit_residual")
+
+
+def test_energy_audit_off_changes_no_trajectory(tmp_path):
+    """``[output] energy_audit = false`` compiles force loops without the audit (the
+    speed of ``mpigran bench``'s like-for-like comparison with LAMMPS): every state and
+    every other series stay bitwise those of the audited run, the contact losses it did
+    not accumulate are NaN, and the audited run's balance closes."""
+    on = mpigran.run(SCENE, tmp_path / "on")
+    off = mpigran.run(SCENE.replace("contacts = true", "contacts = true\nenergy_audit = false"),
+                      tmp_path / "off")
+    for k in on.final:
+        assert np.array_equal(on.final[k], off.final[k]), k
+    for k in SERIES:
+        if k in AUDIT_SERIES:
+            assert np.all(np.isnan(off.series[k])), k
+        else:
+            assert np.array_equal(on.series[k], off.series[k], equal_nan=True), k
+    # the audited run: residual small against the work of the walls and the losses
+    s = on.series
+    scale = np.abs(s["work_walls"]) + s["loss_damping"] + s["loss_friction"]
+    assert np.all(np.isfinite(s["audit_residual"]))
+    assert abs(s["audit_residual"][-1]) < 0.1 * scale[-1]

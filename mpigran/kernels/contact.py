@@ -47,14 +47,17 @@ def clear_forces(F, n):
 
 
 @njit(cache=True, error_model="numpy")
-def pair_forces_frictional(G, F, pa, pb, S, prm, advance_history=True):
-    """``advance_history=False`` evaluates the forces of the current state without
-    touching the shear histories (the start of a run, as LAMMPS's setup does)."""
+def pair_forces_frictional(G, F, pa, pb, S, prm, dth, A):
+    """Forces of the listed pairs, added to both grains. ``dth``: the time by which the
+    shear histories advance (dt; 0 to evaluate the current state, as LAMMPS's setup
+    does). ``A``: the force rows again, to accumulate the energy audit (each pair's
+    dashpot, slip and opening losses go to its lower-id grain, so every pair is counted
+    once on any number of ranks), or None: numba compiles a loop without the audit."""
     kn = prm[P_KN]
     ks = prm[P_KS]
     gam = prm[P_GAMMA]
     muk = prm[P_MU] / ks
-    clamp = prm[P_CLAMP] != 0.0
+    fmin = 0.0 if prm[P_CLAMP] != 0.0 else -np.inf
     dt = prm[P_DT]
     L = prm[P_L]
     for k in range(pa.size):
@@ -66,10 +69,9 @@ def pair_forces_frictional(G, F, pa, pb, S, prm, advance_history=True):
         d2 = dx * dx + dy * dy
         if d2 >= rs * rs:
             s = S[k]
-            if s != 0.0 and advance_history:
-                e = 0.25 * ks * s * s
-                F[a, FOPEN] += e
-                F[b, FOPEN] += e
+            if s != 0.0:
+                if A is not None:
+                    A[a, FOPEN] += 0.5 * ks * s * s
                 S[k] = 0.0
             continue
         d = np.sqrt(d2)
@@ -81,33 +83,30 @@ def pair_forces_frictional(G, F, pa, pb, S, prm, advance_history=True):
         vn = dvx * nx + dvy * ny
         vt = dvy * nx - dvx * ny - (G[a, R] * G[a, W] + G[b, R] * G[b, W])
         meff = 1.0 / (G[a, IM] + G[b, IM])
-        fn = kn * (rs - d) - gam * meff * vn
-        if clamp and fn < 0.0:
-            fn = 0.0
-        hd = 0.5 * gam * meff * vn * vn * dt
-        s, ft, loss = _tangential(S[k], vt, fn, ks, muk, dt if advance_history else 0.0)
-        if advance_history:
-            S[k] = s
-        hl = 0.5 * loss
+        # max(): the optional clamp of attraction without a branch
+        fn = max(kn * (rs - d) - gam * meff * vn, fmin)
+        s, ft, loss = _tangential(S[k], vt, fn, ks, muk, dth)
+        S[k] = s
         fx = fn * nx - ft * ny
         fy = fn * ny + ft * nx
         F[a, FX] += fx
         F[a, FY] += fy
         F[a, TQ] += ft
-        F[a, FDAMP] += hd
-        F[a, FFRIC] += hl
+        if A is not None:
+            A[a, FDAMP] += gam * meff * vn * vn * dt
+            A[a, FFRIC] += loss
         F[b, FX] -= fx
         F[b, FY] -= fy
         F[b, TQ] += ft
-        F[b, FDAMP] += hd
-        F[b, FFRIC] += hl
 
 
 @njit(cache=True, error_model="numpy")
-def pair_forces_frictionless(G, F, pa, pb, prm):
+def pair_forces_frictionless(G, F, pa, pb, prm, A):
+    """mu = 0 or k_s = 0: no tangential force, no spin, no history. ``A`` as in
+    ``pair_forces_frictional``."""
     kn = prm[P_KN]
     gam = prm[P_GAMMA]
-    clamp = prm[P_CLAMP] != 0.0
+    fmin = 0.0 if prm[P_CLAMP] != 0.0 else -np.inf
     dt = prm[P_DT]
     L = prm[P_L]
     for k in range(pa.size):
@@ -125,18 +124,15 @@ def pair_forces_frictionless(G, F, pa, pb, prm):
         ny = dy * inv
         vn = (G[a, VX] - G[b, VX]) * nx + (G[a, VY] - G[b, VY]) * ny
         meff = 1.0 / (G[a, IM] + G[b, IM])
-        fn = kn * (rs - d) - gam * meff * vn
-        if clamp and fn < 0.0:
-            fn = 0.0
-        hd = 0.5 * gam * meff * vn * vn * dt
+        fn = max(kn * (rs - d) - gam * meff * vn, fmin)
         fx = fn * nx
         fy = fn * ny
         F[a, FX] += fx
         F[a, FY] += fy
-        F[a, FDAMP] += hd
+        if A is not None:
+            A[a, FDAMP] += gam * meff * vn * vn * dt
         F[b, FX] -= fx
         F[b, FY] -= fy
-        F[b, FDAMP] += hd
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -166,20 +162,19 @@ def wall_gap(G, i, j, wgx, wside, Wst, L, rw):
 
 
 @njit(cache=True, error_model="numpy")
-def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs,
-                advance_history=True):
+def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs, dth, A):
     """Contacts of free grains with wall grains (glued, not rotating, m_eff = m_i), after
     all free pairs, in grain order and wall-id order within a grain.
 
     ``accs[2*side]``, ``accs[2*side+1]``: order-independent fixed-point accumulators
     (``exact.fix_add``) of the x and y force of the grains on that wall (the reaction of
-    the force on the grains)."""
+    the force on the grains). ``dth`` and ``A`` as in ``pair_forces_frictional``."""
     kn = prm[P_KN]
     ks = prm[P_KS]
     gam = prm[P_GAMMA]
     # frictional is False whenever ks = 0
     muk = prm[P_MU] / ks if frictional else 0.0
-    clamp = prm[P_CLAMP] != 0.0
+    fmin = 0.0 if prm[P_CLAMP] != 0.0 else -np.inf
     dt = prm[P_DT]
     L = prm[P_L]
     rw = prm[P_WALLR]
@@ -193,8 +188,9 @@ def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs,
         d2 = dx * dx + dy * dy
         if d2 >= rs * rs:
             s = WS[k]
-            if s != 0.0 and advance_history:
-                F[i, FOPEN] += 0.5 * ks * s * s
+            if s != 0.0:
+                if A is not None:
+                    A[i, FOPEN] += 0.5 * ks * s * s
                 WS[k] = 0.0
             continue
         d = np.sqrt(d2)
@@ -204,18 +200,17 @@ def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs,
         dvy = G[i, VY] - Wst[side, WVY]
         vn = dvx * nx + dvy * ny
         meff = 1.0 / G[i, IM]
-        fn = kn * (rs - d) - gam * meff * vn
-        if clamp and fn < 0.0:
-            fn = 0.0
-        F[i, FDAMP] += gam * meff * vn * vn * dt
+        fn = max(kn * (rs - d) - gam * meff * vn, fmin)
+        if A is not None:
+            A[i, FDAMP] += gam * meff * vn * vn * dt
         ft = 0.0
         if frictional:
             vt = dvy * nx - dvx * ny - G[i, R] * G[i, W]
-            s, ft, loss = _tangential(WS[k], vt, fn, ks, muk, dt if advance_history else 0.0)
-            if advance_history:
-                WS[k] = s
+            s, ft, loss = _tangential(WS[k], vt, fn, ks, muk, dth)
+            WS[k] = s
             F[i, TQ] += ft
-            F[i, FFRIC] += loss
+            if A is not None:
+                A[i, FFRIC] += loss
         fx = fn * nx - ft * ny
         fy = fn * ny + ft * nx
         F[i, FX] += fx

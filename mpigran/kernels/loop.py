@@ -5,7 +5,7 @@ the global wall-force reduction in between (``domain.py``); the arithmetic is th
 """
 from numba import njit
 
-from .layout import WFX, WFY
+from .layout import WFX, WFY, P_DT
 from .contact import clear_forces, pair_forces_frictional, pair_forces_frictionless, wall_forces
 from .exact import fix_value
 from .integrate import close_step, open_step, walls_open, walls_close
@@ -15,18 +15,19 @@ DONE, REBUILD = 0, 1
 
 @njit(cache=True)
 def local_forces(G, F, n_tot, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs,
-                 advance_history=True):
+                 dth, A):
     """Pair and wall-contact forces of this rank; leaves the wall totals of this rank in
-    the fixed-point accumulators ``accs``."""
+    the fixed-point accumulators ``accs``. ``dth``: how far the shear histories advance
+    (dt, or 0); ``A``: ``F`` to accumulate the energy audit, or None (compiled without)."""
     clear_forces(F, n_tot)
     if frictional:
-        pair_forces_frictional(G, F, pa, pb, S, prm, advance_history)
+        pair_forces_frictional(G, F, pa, pb, S, prm, dth, A)
     else:
-        pair_forces_frictionless(G, F, pa, pb, prm)
+        pair_forces_frictionless(G, F, pa, pb, prm, A)
     for a in range(accs.shape[0]):
         for c in range(accs.shape[1]):
             accs[a, c] = 0
-    wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs, advance_history)
+    wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs, dth, A)
 
 
 @njit(cache=True)
@@ -38,11 +39,12 @@ def set_wall_forces(Wst, accs):
 
 @njit(cache=True)
 def advance(G, F, C, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs,
-            nsteps, phase, lim2):
+            nsteps, phase, lim2, A):
     """Advance ``nsteps`` whole steps from a synchronised state (phase 0) or from a state
     drifted and rebuilt but awaiting its forces (phase 1). Stops early, drifted, when a
     grain or a wall has moved more than skin/2 (``lim2`` its square) since the last
-    build. Returns (steps completed, DONE or REBUILD)."""
+    build. ``A``: ``F``, or None for a loop without the energy audit. Returns (steps
+    completed, DONE or REBUILD)."""
     done = 0
     if nsteps <= 0:
         return 0, DONE
@@ -53,7 +55,7 @@ def advance(G, F, C, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictio
             return 0, REBUILD
     while True:
         local_forces(G, F, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictional,
-                     accs)
+                     accs, prm[P_DT], A)
         set_wall_forces(Wst, accs)
         done += 1
         if done == nsteps:

@@ -87,68 +87,91 @@ def _cell_grid(C, n_tot, L, xo, width, periodic, cs, ncx):
     return ncx, ncy, cell, start, items
 
 
-def find_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic):
+def find_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit=np.inf):
     """Half pair list of grains whose reference positions are closer than
     R_i + R_j + skin, oriented with the lower global id first, in the global order;
-    pairs of two ghosts are left to their owners. Returns (pa, pb) as int64 arrays."""
+    pairs of two ghosts are left to their owners. ``rsplit``: grains larger than this are
+    searched separately (``split_radius``). Returns (pa, pb) as int64 arrays."""
     cap = 4 * n_tot + 16
     while True:
         pa = np.empty(cap, np.int64)
         pb = np.empty(cap, np.int64)
-        n = _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, pa, pb)
+        n = _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit,
+                        pa, pb)
         if n <= cap:
             return _global_order(C, ids, n_own, n_tot, prm, pa[:n], pb[:n])
         cap = n
 
 
-# cells are a cutoff (REACH = 1) or half a cutoff (REACH = 2, fewer candidates but more
-# cells to visit: slower here at a few grains per cell) wide
-_REACH = 1
+def split_radius(radii, skin):
+    """The radius above which grains are searched as 'large' (LAMMPS's neighbor multi, in
+    two classes). Cells sized by the largest grain of a broad distribution (the bench
+    states' Gaussian tail reaches 3.2 R̄) hold ten grains and most candidates are far
+    apart; cells sized for all but the largest 1%, with each large grain scanning the
+    wider square it needs, make the search of those states 20% faster. Measured on
+    them, splitting lower costs more in the large grains' scans than it saves. The
+    choice changes the search, never the list."""
+    r = np.asarray(radii, dtype=np.float64)
+    if r.size < 100:
+        return np.inf
+    r99 = float(np.quantile(r, 0.99))
+    rmax = float(r.max())
+    return r99 if 2.0 * r99 + skin < 0.85 * (2.0 * rmax + skin) else np.inf
 
 
 @njit(cache=True)
-def _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, pa, pb):
-    """Each close pair once, from the forward half of a (2 reach + 1)^2 stencil of cells,
-    oriented lower id first. Fills pa, pb up to their size and returns the number of
-    pairs (the caller retries if it is larger); the arrays are never reallocated inside
-    the loop, which would cost reference counting per candidate."""
+def _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit, pa, pb):
+    """Each close pair once, oriented lower id first. Pairs of two small grains (radius
+    at most ``rsplit``) come from the forward half of the 3 x 3 stencil of cells
+    2 rsplit + skin wide; each large grain scans every cell within its own reach and
+    takes its pairs with small grains and with later large ones. Fills pa, pb up to
+    their size and returns the number of pairs (the caller retries if it is larger); the
+    arrays are never reallocated inside the loop, which would cost reference counting
+    per candidate."""
     L = prm[P_L]
-    cs = prm[P_CELL] / _REACH
+    rmax = 0.0
+    for i in range(n_tot):
+        rmax = max(rmax, G[i, R])
+    rsplit = min(rsplit, rmax)
+    cs = 2.0 * rsplit + skin
     ncx = max(1, int(width / cs))
-    if periodic and ncx < 2 * _REACH + 1:
+    if periodic and ncx < 3:
         ncx = 1  # one column: the minimum image finds pairs across the seam
     ncx, ncy, cell, start, items = _cell_grid(C, n_tot, L, xo, width, periodic, cs, ncx)
     sx = np.empty(n_tot)
     sy = np.empty(n_tot)
     sr = np.empty(n_tot)
+    big = np.empty(n_tot, np.bool_)
     for p in range(n_tot):
         i = items[p]
         sx[p] = C[i, XREF]
         sy[p] = C[i, YREF]
         sr[p] = G[i, R] + skin
-    # forward half of the stencil: same row to the right, then the rows above
-    nstencil = _REACH + _REACH * (2 * _REACH + 1)
-    ox = np.empty(nstencil, np.int64)
-    oy = np.empty(nstencil, np.int64)
-    m = 0
-    for dx in range(1, _REACH + 1):
-        ox[m] = dx
-        oy[m] = 0
-        m += 1
-    for dy in range(1, _REACH + 1):
-        for dx in range(-_REACH, _REACH + 1):
-            ox[m] = dx
-            oy[m] = dy
-            m += 1
+        big[p] = G[i, R] > rsplit
     cap = pa.size
     npair = 0
+    # small pairs. The candidate cells of a cell as ranges of consecutive cells
+    # [lo, hi); the first range starts with the cell itself (its grains after p). Away
+    # from the first and last column the forward stencil is two such ranges: the cell
+    # and its right neighbour, and the three cells above (fewer, longer inner loops)
+    ox = np.array([1, -1, 0, 1])
+    oy = np.array([0, 1, 1, 1])
+    rlo = np.empty(5, np.int64)
+    rhi = np.empty(5, np.int64)
     for c in range(ncx * ncy):
         cy = c // ncx
         cx = c - cy * ncx
-        for nb in range(nstencil + 1):
-            if nb == nstencil:
-                cc = c
-            else:
+        nr = 1
+        rlo[0] = c
+        rhi[0] = c + 1
+        if ncx >= 3 and 0 < cx < ncx - 1:
+            rhi[0] = c + 2
+            if cy + 1 < ncy:
+                rlo[1] = c + ncx - 1
+                rhi[1] = c + ncx + 2
+                nr = 2
+        else:
+            for nb in range(4):
                 if ncx == 1 and ox[nb] != 0:
                     continue
                 ny = cy + oy[nb]
@@ -159,14 +182,61 @@ def _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, pa, pb)
                     nx = nx % ncx
                 elif nx < 0 or nx >= ncx:
                     continue
-                cc = ny * ncx + nx
-            for p in range(start[c], start[c + 1]):
-                xi = sx[p]
-                yi = sy[p]
-                ri = sr[p] - skin
-                ghost_i = items[p] >= n_own
-                q0 = p + 1 if cc == c else start[cc]
-                for q in range(q0, start[cc + 1]):
+                rlo[nr] = ny * ncx + nx
+                rhi[nr] = rlo[nr] + 1
+                nr += 1
+        for p in range(start[c], start[c + 1]):
+            if big[p]:
+                continue
+            xi = sx[p]
+            yi = sy[p]
+            ri = sr[p] - skin
+            ghost_i = items[p] >= n_own
+            for r in range(nr):
+                q0 = p + 1 if r == 0 else start[rlo[r]]
+                for q in range(q0, start[rhi[r]]):
+                    dx = seam(xi - sx[q], L)
+                    dy = yi - sy[q]
+                    rc = ri + sr[q]
+                    if dx * dx + dy * dy < rc * rc and not big[q]:
+                        i = items[p]
+                        j = items[q]
+                        if ghost_i and j >= n_own:
+                            continue
+                        if npair < cap:
+                            if ids[i] < ids[j]:
+                                pa[npair] = i
+                                pb[npair] = j
+                            else:
+                                pa[npair] = j
+                                pb[npair] = i
+                        npair += 1
+    # pairs with a large grain: the whole square of cells within its reach, each column
+    # and row once
+    for p in range(n_tot):
+        if not big[p]:
+            continue
+        xi = sx[p]
+        yi = sy[p]
+        ri = sr[p] - skin
+        ghost_i = items[p] >= n_own
+        c = cell[items[p]]
+        cy = c // ncx
+        cx = c - cy * ncx
+        reach = int(np.ceil((ri + rmax + skin) / cs))
+        if periodic:
+            x0 = cx - reach
+            ncol = min(2 * reach + 1, ncx)
+        else:
+            x0 = max(cx - reach, 0)
+            ncol = min(cx + reach, ncx - 1) - x0 + 1
+        for yy in range(max(cy - reach, 0), min(cy + reach, ncy - 1) + 1):
+            for k in range(ncol):
+                nx = (x0 + k) % ncx
+                cc = yy * ncx + nx
+                for q in range(start[cc], start[cc + 1]):
+                    if big[q] and q <= p:
+                        continue
                     dx = seam(xi - sx[q], L)
                     dy = yi - sy[q]
                     rc = ri + sr[q]

@@ -1,0 +1,119 @@
+"""The neighbour search against brute force on broad size distributions.
+
+The bench states' radii are a Gaussian cut only below (the tail reaches 3.2 R̄), and the
+search then splits grains into small and large ones (``split_radius``). Whatever the
+split, the list must hold exactly the pairs closer than R_i + R_j + skin, once each,
+lower id first, in the global order: periodic boxes and strips with ghosts alike.
+"""
+import numpy as np
+import pytest
+
+from mpigran.kernels import layout as K
+from mpigran.kernels.neighbors import find_pairs, split_radius, order_keys
+
+SKIN = 0.2
+
+
+def broad_packing(n, seed, nu=0.8):
+    """Random positions of n grains (overlaps allowed: the search does not care) with
+    radii N(0.5, 0.5) cut below at 0.05: a much broader tail than the bench states."""
+    rng = np.random.default_rng(seed)
+    r = rng.normal(0.5, 0.5, 4 * n)
+    r = r[r > 0.05][:n]
+    L = float(np.sqrt(np.pi * (r ** 2).sum() / nu))
+    x = rng.uniform(0.0, L, n)
+    y = rng.uniform(0.0, L, n)
+    G = np.zeros((n, K.NG))
+    C = np.zeros((n, K.NC))
+    G[:, K.X], G[:, K.Y], G[:, K.R] = x, y, r
+    C[:, K.XREF], C[:, K.YREF] = x, y
+    ids = rng.permutation(n).astype(np.int64) + 1
+    prm = np.zeros(K.NPARAM)
+    prm[K.P_L] = L
+    prm[K.P_CELL] = 2 * r.max() + SKIN
+    return G, C, ids, prm, L
+
+
+def brute(G, ids, L, rows_a, rows_b):
+    """Pair keys (lower id, higher id) of all rows_a x rows_b pairs within the cutoff."""
+    ia, ib = np.meshgrid(rows_a, rows_b, indexing="ij")
+    ia, ib = ia.ravel(), ib.ravel()
+    keep = ia != ib
+    ia, ib = ia[keep], ib[keep]
+    dx = G[ia, K.X] - G[ib, K.X]
+    dx -= L * np.rint(dx / L)
+    dy = G[ia, K.Y] - G[ib, K.Y]
+    rc = G[ia, K.R] + G[ib, K.R] + SKIN
+    close = dx * dx + dy * dy < rc * rc
+    lo = np.minimum(ids[ia[close]], ids[ib[close]])
+    hi = np.maximum(ids[ia[close]], ids[ib[close]])
+    return np.unique(lo * (1 << 32) + hi)
+
+
+def listed(pa, pb, ids):
+    assert np.all(ids[pa] < ids[pb]), "a pair not oriented lower id first"
+    keys = ids[pa] * (1 << 32) + ids[pb]
+    assert np.unique(keys).size == keys.size, "a pair listed twice"
+    return np.sort(keys)
+
+
+def assert_global_order(pa, pb, C, ids, n, prm):
+    key = order_keys(C, ids, n, prm)
+    k = np.stack([key[pa], ids[pb]])
+    order = np.lexsort((k[1], k[0]))
+    assert np.array_equal(order, np.arange(pa.size)), "pairs not in the global order"
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_periodic_box_any_split_gives_the_brute_force_list(seed):
+    G, C, ids, prm, L = broad_packing(1500, seed)
+    n = ids.size
+    want = brute(G, ids, L, np.arange(n), np.arange(n))
+    rauto = split_radius(G[:, K.R], SKIN)
+    # the automatic split is a real one here (large grains exist), and so are the
+    # forced ones: from almost every grain large to none
+    assert np.isfinite(rauto) and np.sum(G[:, K.R] > rauto) >= 10
+    for rsplit in (rauto, np.inf, 0.3, 0.6, 1.0, float(np.quantile(G[:, K.R], 0.999))):
+        pa, pb = find_pairs(G, C, ids, n, n, prm, SKIN, 0.0, L, True, rsplit)
+        got = listed(pa, pb, ids)
+        assert np.array_equal(got, want), (
+            f"rsplit {rsplit}: {np.setdiff1d(want, got).size} pairs missing, "
+            f"{np.setdiff1d(got, want).size} extra")
+        assert_global_order(pa, pb, C, ids, n, prm)
+
+
+def test_strip_with_ghosts_lists_owned_pairs_once():
+    """A strip [lo, hi) of a periodic box: owned grains inside, ghosts within a halo of
+    cutoff + skin on either side (wrapped coordinates), searched over [lo - halo,
+    hi + halo) as ``StripDomain.cell_range`` gives it. Every pair with an owned grain
+    is listed; pairs of two ghosts are not."""
+    G, C, ids, prm, L = broad_packing(2000, 5)
+    cut = prm[K.P_CELL]
+    lo, hi, halo = 0.3 * L, 0.65 * L, cut + SKIN
+    u = (G[:, K.X] - lo) % L
+    own = np.flatnonzero(u < hi - lo)
+    ghost = np.flatnonzero((u >= hi - lo) & ((u < hi - lo + halo) | (u >= L - halo)))
+    xo, width = lo - halo, hi - lo + 2 * halo
+    rows = np.concatenate([own, ghost])
+    G2, C2, ids2 = G[rows], C[rows], ids[rows]
+    n_own, n_tot = own.size, rows.size
+    a = np.arange(n_tot)
+    want = brute(G2, ids2, L, np.arange(n_own), a)
+    for rsplit in (split_radius(G2[:n_own, K.R], SKIN), np.inf, 0.5):
+        pa, pb = find_pairs(G2, C2, ids2, n_own, n_tot, prm, SKIN, xo, width, False, rsplit)
+        got = listed(pa, pb, ids2)
+        assert np.all((pa < n_own) | (pb < n_own)), "a pair of two ghosts listed"
+        assert np.array_equal(got, want), (
+            f"rsplit {rsplit}: {np.setdiff1d(want, got).size} pairs missing, "
+            f"{np.setdiff1d(got, want).size} extra")
+
+
+def test_narrow_periodic_box_wraps_large_grains_once():
+    """A box only a few cells wide: a large grain's square of cells wraps onto itself and
+    must still visit each column once (no pair listed twice)."""
+    G, C, ids, prm, L = broad_packing(60, 7, nu=0.5)
+    n = ids.size
+    want = brute(G, ids, L, np.arange(n), np.arange(n))
+    for rsplit in (0.3, 0.5, np.inf):
+        pa, pb = find_pairs(G, C, ids, n, n, prm, SKIN, 0.0, L, True, rsplit)
+        assert np.array_equal(listed(pa, pb, ids), want)
