@@ -653,6 +653,55 @@ def _mu_color(mu):
     return _MU_COLOR.get(round(mu, 6), "tab:green")
 
 
+# -------------------------------------------------------------- scaling and accuracy
+
+def plot_scaling(curves, path, title):
+    """curves: {label: [(ranks, particle-steps/s, efficiency)]}; rate and efficiency
+    against the rank count (used by scaling/strong.py and scaling/weak.py)."""
+    fig = _new_figure(8, 3.4)
+    a1, a2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    for label, pts in curves.items():
+        p = np.array([q[0] for q in pts], float)
+        a1.loglog(p, [q[1] / 1e6 for q in pts], "o-", label=label)
+        a2.semilogx(p, [q[2] for q in pts], "o-", label=label)
+    a1.set_xlabel("ranks")
+    a1.set_ylabel("particle-steps / s (M)")
+    a2.set_xlabel("ranks")
+    a2.set_ylabel("parallel efficiency")
+    a2.axhline(0.9, color="0.6", lw=0.8, ls="--")
+    a2.set_ylim(0, 1.15)
+    a1.legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_speed_vs_error(rows, path):
+    """rows: dicts with dt_over_tcol, cost (wall seconds per unit simulated time) and the
+    errors (e_n, audit, observables' biases); error against cost, one curve each."""
+    fig = _new_figure(8, 3.6)
+    a1, a2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    for key, label in (("err_en", "|e_n error| (binary collision)"),
+                       ("err_audit", "audit residual / work (CVBC)"),
+                       ("err_sigma", "|bias of <sigma>| / <sigma>"),
+                       ("err_Z", "|bias of <Z>| / <Z>")):
+        pts = [(r["cost"], r[key]) for r in rows if r.get(key) is not None
+               and np.isfinite(r[key]) and r[key] > 0]
+        if pts:
+            c, e = zip(*sorted(pts))
+            a1.loglog(c, e, "o-", label=label)
+    a1.set_xlabel("wall-clock s per unit simulated time (CVBC 24x24)")
+    a1.set_ylabel("relative error")
+    a1.axhline(0.01, color="0.6", lw=0.8, ls="--")
+    a1.legend(fontsize=7)
+    inv = [1.0 / r["dt_over_tcol"] for r in rows]
+    a2.semilogx(inv, [r["rate"] / 1e6 for r in rows], "o-")
+    a2.set_xlabel("t_col / dt")
+    a2.set_ylabel("particle-steps / s (M)")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 # ---------------------------------------------------------------------------- Fig 1
 
 def _snapshot_frames(info):

@@ -40,6 +40,10 @@ class Stage:
     def remaining(self, sim, prog):
         return prog["total"] - prog["steps"]
 
+    def before_chunk(self, sim, prog):
+        """Called before each run of steps (chunks never cross a multiple of
+        series_every)."""
+
     def finished(self, sim, prog):
         return self.remaining(sim, prog) <= 0
 
@@ -168,8 +172,14 @@ class Shear(Stage):
         v = self.velocity(sim)
         w.set_mode(0, K.HELD)
         if self.spec.type == "shear_cfbc":
-            # starts with the wall at rest in y at the current h
-            w.set_mode(1, K.CFBC, vx=v, vy=0.0, normal_stress=self.spec.normal_stress)
+            # starts with the wall at rest in y at the current h; with ramp_time, under
+            # the stress the grains exert on it, going to the applied N
+            n_target = self.spec.normal_stress
+            n0 = float(w.state[1, K.WFY]) / e.L
+            if self.spec.ramp_time > 0.0 and n0 > 0.0 and n0 != n_target:
+                prog["ramp"] = [n0, int(e.step), max(1, int(round(self.spec.ramp_time / e.dt)))]
+            w.set_mode(1, K.CFBC, vx=v, vy=0.0, normal_stress=n_target)
+            self.before_chunk(sim, prog)
         else:
             w.set_mode(1, K.PRESCRIBED, vx=v)
         key, val = self.spec.duration
@@ -185,6 +195,19 @@ class Shear(Stage):
 
     def resume(self, sim, prog):
         sim.engine.set_damping(0.0)
+
+    def before_chunk(self, sim, prog):
+        """The CFBC ramp: the applied stress goes geometrically from the grains' stress
+        at the start to N over ramp_time, held constant over each series_every block of
+        steps (so that a restart applies the same stress at every step)."""
+        if "ramp" not in prog:
+            return
+        n0, step0, nramp = prog["ramp"]
+        every = sim.scene.output.series_every
+        block = (sim.engine.step // every) * every
+        f = min(max((block - step0) / nramp, 0.0), 1.0)
+        n = self.spec.normal_stress
+        sim.engine.walls.state[1, K.WNSTRESS] = n0 * (n / n0) ** f if f < 1.0 else n
 
     def results(self, sim, prog, rows):
         """Steady-state means and standard deviations over the second half of the stage,

@@ -61,7 +61,7 @@ _STAGE_KEYS: dict[str, tuple[str, ...]] = {
     "relax": _RELAX_KEYS,
     "step_strain": ("strain",) + _RELAX_KEYS,
     "shear_cvbc": _DURATION_KEYS + _DRIVE_KEYS,
-    "shear_cfbc": _DURATION_KEYS + _DRIVE_KEYS + ("normal_stress",),
+    "shear_cfbc": _DURATION_KEYS + _DRIVE_KEYS + ("normal_stress", "ramp_time"),
 }
 
 # Damping is off in every measured stage (SPEC §2), so shear stages get 0.0 and no key.
@@ -70,7 +70,7 @@ _STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
     "relax": {"damping": 0.02, "ke_threshold": 1e-14, "max_steps": 500000},
     "step_strain": {"strain": 1e-5, "damping": 0.02, "ke_threshold": 1e-14, "max_steps": 500000},
     "shear_cvbc": {"damping": 0.0},
-    "shear_cfbc": {"damping": 0.0},
+    "shear_cfbc": {"damping": 0.0, "ramp_time": 0.0},
 }
 
 
@@ -124,6 +124,7 @@ class Init:
     free_types: tuple[int, ...] = (1,)
     bottom_wall_types: tuple[int, ...] = (2,)
     top_wall_types: tuple[int, ...] = (3,)
+    tile_x: int = 1
 
 
 @dataclass(frozen=True)
@@ -154,6 +155,7 @@ class Stage:
     damping: float | None = None
     ke_threshold: float | None = None
     max_steps: int | None = None
+    ramp_time: float | None = None
 
     def __post_init__(self):
         if self.type not in _STAGE_DEFAULTS:
@@ -491,6 +493,7 @@ _INIT = (
     ("free_types", _types, (1,)),
     ("bottom_wall_types", _types, (2,)),
     ("top_wall_types", _types, (3,)),
+    ("tile_x", _POS_INT, 1),
 )
 _OUTPUT = (
     ("series_every", _POS_INT, 100),
@@ -509,6 +512,7 @@ _STAGE_CHECKS: dict[str, Check] = {
     "steps": _POS_INT, "time": _POS, "strain": _POS,
     "velocity": _POS, "shear_rate": _POS, "normal_stress": _POS,
     "speed": _POS, "damping": _NONNEG, "ke_threshold": _POS, "max_steps": _POS_INT,
+    "ramp_time": _NONNEG,
 }
 
 

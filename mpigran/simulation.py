@@ -346,6 +346,7 @@ class Simulation:
                         if n <= 0:
                             self.checkpoint()
                             return False
+                    stage.before_chunk(self, self.prog)
                     self.engine.advance(n)
                     self.prog["steps"] += n
                     _maybe_fail(self)

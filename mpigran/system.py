@@ -110,11 +110,40 @@ def choose_dt(scene, masses):
     return dt
 
 
+def tile_x(grains, walls, length, k):
+    """k copies of a state side by side in x (SPEC §7: large states are tiled, exactly
+    and at once, rather than compacted). Copy j is shifted by j l and its ids by j times
+    the largest id present, so ids stay distinct; walls are tiled with the grains (their
+    default mass, the sum of their grains', grows with them)."""
+    if k == 1:
+        return grains, walls, length
+    n = grains.n_own
+    G, C, ids = grains.G[:n], grains.C[:n], grains.ids[:n]
+    base = int(max(ids.max(initial=0), walls.ids.max(initial=0)))
+    shift = np.repeat(np.arange(k), n)
+    col = {c: np.tile(G[:, c], k) for c in range(K.NG)}
+    tiled = make_grains(np.tile(ids, k) + base * shift, col[K.X] + length * shift, col[K.Y],
+                        col[K.VX], col[K.VY], col[K.W], col[K.R], np.tile(C[:, K.M], k))
+    sides = []
+    for s in (0, 1):
+        lo, hi = walls.start[s], walls.start[s + 1]
+        m = hi - lo
+        wshift = np.repeat(np.arange(k), m)
+        sides.append((np.tile(walls.gx[lo:hi], k) + length * wshift,
+                      np.tile(walls.ids[lo:hi], k) + base * wshift))
+    st = walls.state
+    w = Walls.build(sides[0][0], sides[0][1], float(st[0, K.WY]), sides[1][0], sides[1][1],
+                    float(st[1, K.WY]), walls.radius, 1.0)
+    w.state[:, K.WMASS] = st[:, K.WMASS] * k
+    return tiled, w, k * length
+
+
 def build_system(scene):
     if scene.init.lammps_data is not None:
         grains, walls, length = _from_lammps(scene)
     else:
         grains, walls, length = _generated(scene)
+    grains, walls, length = tile_x(grains, walls, length, scene.init.tile_x)
     if 2 * (2 * grains.col(K.R).max() + scene.run.skin) > length:
         raise SceneError(f"box: length {length:.4g} is below two neighbour cutoffs")
     dt = choose_dt(scene, grains.ccol(K.M))

@@ -38,10 +38,10 @@ def lammps(data, ranks, steps, mu):
     return float(m.group(1))
 
 
-def mpigran(state, ranks, steps, mu):
+def mpigran(state, ranks, steps, mu, audit):
     scene = os.path.join(ROOT, "jobs", "bench", f"{state}_shear.toml")
     cmd = [sys.executable, "-m", "mpigran", "bench", scene, "--steps", str(steps), "--json",
-           "--set", f"contact.mu={mu}"]
+           "--set", f"contact.mu={mu}", "--set", f"output.energy_audit={str(audit).lower()}"]
     if ranks > 1:
         cmd = [MPIEXEC, "-n", str(ranks)] + cmd
     out = subprocess.run(cmd, capture_output=True, text=True, check=True)
@@ -65,29 +65,36 @@ def main():
         with gzip.open(os.path.join(SHARED, f"{st}.data.gz"), "rb") as f, open(data, "wb") as g:
             shutil.copyfileobj(f, g)
         for p in a.ranks:
-            lr, mr, extra = [], [], None
+            lr, mr, ar, extra = [], [], [], None
             for _ in range(a.repeat):
                 lr.append(lammps(data, p, STEPS[st], a.mu))
-                res = mpigran(st, p, STEPS[st], a.mu)
+                # like for like: LAMMPS keeps no energy audit; then mpigran's default
+                res = mpigran(st, p, STEPS[st], a.mu, audit=False)
                 mr.append(res["particle_steps_per_s"])
                 extra = res
+                ar.append(mpigran(st, p, STEPS[st], a.mu, audit=True)["particle_steps_per_s"])
             row = {"state": st, "grains": extra["grains"], "ranks": p, "steps": STEPS[st],
                    "lammps_best": max(lr), "lammps_median": statistics.median(lr),
                    "mpigran_best": max(mr), "mpigran_median": statistics.median(mr),
+                   "audit_best": max(ar), "audit_median": statistics.median(ar),
                    "us_per_step": extra.get("us_per_step")}
             row["ratio_best"] = row["mpigran_best"] / row["lammps_best"]
             row["ratio_median"] = row["mpigran_median"] / row["lammps_median"]
+            row["audit_ratio_best"] = row["audit_best"] / row["lammps_best"]
             rows.append(row)
             print(json.dumps(row), flush=True)
     lines = [f"mu = {a.mu}, free-grain steps per second (M/s), best and median of {a.repeat} "
-             "alternating runs", "",
+             "alternating runs; mpigran without the energy audit (the same work as LAMMPS), "
+             "and with it (the default)", "",
              "| state | grains | ranks | LAMMPS best | mpigran best | ratio | LAMMPS median "
-             "| mpigran median | ratio |", "|---|---|---|---|---|---|---|---|---|"]
+             "| mpigran median | ratio | with audit best | ratio |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['state']} | {r['grains']} | {r['ranks']} | {r['lammps_best']/1e6:.2f} "
                      f"| {r['mpigran_best']/1e6:.2f} | {r['ratio_best']:.2f} "
                      f"| {r['lammps_median']/1e6:.2f} | {r['mpigran_median']/1e6:.2f} "
-                     f"| {r['ratio_median']:.2f} |")
+                     f"| {r['ratio_median']:.2f} | {r['audit_best']/1e6:.2f} "
+                     f"| {r['audit_ratio_best']:.2f} |")
     text = "\n".join(lines) + "\n"
     print(text)
     if a.out:

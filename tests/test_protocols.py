@@ -9,6 +9,7 @@ import pytest
 
 from mpigran.domain import self_world
 from mpigran.io import open_run
+from mpigran.kernels import layout as K
 from mpigran.scene import parse_scene
 from mpigran.simulation import Simulation
 
@@ -104,6 +105,57 @@ steps = 40000
     assert r["h_std"] < 0.05 * r["h_mean"]
 
 
+def _equal_runs(a, b):
+    ra, rb = open_run(a), open_run(b)
+    for k in ra.final:
+        assert np.array_equal(ra.final[k], rb.final[k]), k
+    for k in ra.series:
+        assert np.array_equal(ra.series[k], rb.series[k]), k
+
+
+RAMP_N = 1e-6
+
+
+def ramp_scene():
+    # 12x12 at nu = 0.84 relaxed: the grains push on the top wall with N ~ 1e-3, a
+    # thousand times the applied 1e-6; ramp over 2000 time units, run for 3000
+    return static_scene(0.84, 0.5, f"""
+[[stages]]
+type = "shear_cfbc"
+normal_stress = {RAMP_N}
+velocity = 1e-3
+time = 3000.0
+ramp_time = 2000.0
+""").with_overrides(["stages.1.max_steps=20000", "output.checkpoint_every=2000"])
+
+
+def test_cfbc_ramp_starts_at_the_grains_stress_and_ends_at_N(tmp_path):
+    """SPEC §7: a CFBC stage started far from balance launches the wall. With ramp_time
+    the applied stress starts at the grains' stress on the wall and goes geometrically
+    to N; the wall moves slowly (no launch) and the stress ends at N. Interrupted
+    mid-ramp and restarted, the run is bitwise the uninterrupted one."""
+    scene = ramp_scene()
+    sim, _ = run(scene, tmp_path / "full")
+    s = open_run(tmp_path / "full").series
+    st = s["stage"] == 2
+    n0 = s["N"][s["stage"] == 1][-1]
+    assert n0 > 100 * RAMP_N
+    assert sim.engine.walls.state[1, K.WNSTRESS] == RAMP_N  # the target at the end
+    # the wall's vertical speed stays small against the shear speed's scale: no launch
+    h = s["h"][st]
+    t = s["time"][st]
+    assert np.max(np.abs(np.diff(h) / np.diff(t))) < 1e-3
+    # the layer followed the falling stress: it dilated
+    assert h[-1] > h[0]
+    sim2, finished = run(scene, tmp_path / "cut", until_step=int(s["step"][st][0]) + 20000)
+    assert not finished
+    sim3 = Simulation(None, None, world=self_world(), progress=False,
+                      restart=str(tmp_path / "cut" / "checkpoint.h5"))
+    assert sim3.run()
+    sim3.close()
+    _equal_runs(tmp_path / "full", tmp_path / "cut")
+
+
 def _audit(tmp_path, dt):
     scene = static_scene(0.84, 0.5, """
 [[stages]]
@@ -129,14 +181,6 @@ def test_energy_audit_residual_small_and_first_order(tmp_path):
     assert w50 > 0 and w100 > 0
     assert r50 < 0.05, r50
     assert r100 < r50, (r50, r100)
-
-
-def _equal_runs(a, b):
-    ra, rb = open_run(a), open_run(b)
-    for k in ra.final:
-        assert np.array_equal(ra.final[k], rb.final[k]), k
-    for k in ra.series:
-        assert np.array_equal(ra.series[k], rb.series[k]), k
 
 
 RESTART_STAGES = """

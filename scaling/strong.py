@@ -1,0 +1,64 @@
+"""Strong scaling: the same state on P = 1, 2, 4, ... ranks (strips along x).
+
+For each size (a saved state of ../shared/bench, optionally tiled k times in x) and
+each rank count, `mpigran bench` gives particle-steps per second and, on more than one
+rank, the time per step split into compute, halo refresh, rebuilds (migration, ghosts,
+lists), global reductions (waiting included) and Python overhead (slowest rank).
+Efficiency = rate(P) / (P rate(1)). Writes a Markdown table and a PNG.
+
+    python scaling/strong.py --states c100 c316 --ranks 1 2 --out docs/strong.md \\
+        --plot docs/figures/strong.png
+    # on a cluster (inside an allocation; jobs/slurm/scaling.sbatch):
+    python scaling/strong.py --states c316 --tile 10 --ranks 1 8 32 128 \\
+        --launcher "srun" --out strong.md
+"""
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import ROOT, SPLIT, bench, md_table, split_cells, write  # noqa: E402
+
+STEPS = {"c24": 20000, "c100": 3000, "c316": 500}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--states", nargs="+", default=["c100", "c316"])
+    ap.add_argument("--tile", type=int, default=1, help="tile each state k times in x")
+    ap.add_argument("--ranks", nargs="+", type=int, default=[1, 2])
+    ap.add_argument("--steps", type=int, help="steps per run (default by size)")
+    ap.add_argument("--audit", choices=("on", "off"), default="off")
+    ap.add_argument("--launcher", help='e.g. "srun" or "mpirun" (default: mpiexec here)')
+    ap.add_argument("--out")
+    ap.add_argument("--plot")
+    a = ap.parse_args()
+    rows, curves = [], {}
+    for st in a.states:
+        scene = os.path.join(ROOT, "jobs", "bench", f"{st}_shear.toml")
+        sets = [f"init.tile_x={a.tile}", f"output.energy_audit={a.audit == 'on'}".lower()]
+        steps = a.steps or max(STEPS[st] // a.tile, 50)
+        base = None
+        for p in a.ranks:
+            res = bench(scene, p, steps, sets, a.launcher)
+            rate = res["particle_steps_per_s"]
+            if base is None:
+                base = rate / a.ranks[0]
+            eff = rate / (p * base)
+            label = f"{st} x{a.tile}" if a.tile > 1 else st
+            rows.append([label, res["grains"], p, f"{rate / 1e6:.2f}", f"{eff:.2f}"]
+                        + split_cells(res))
+            curves.setdefault(label, []).append((p, rate, eff))
+            print(rows[-1], flush=True)
+    text = (f"Strong scaling, free-grain steps per second (M/s), energy audit {a.audit}; "
+            "efficiency against the first rank count; µs per step on the slowest rank\n\n"
+            + md_table(["state", "grains", "ranks", "M/s", "efficiency"]
+                       + [f"{k} µs" for k in SPLIT], rows))
+    write(text, a.out)
+    if a.plot:
+        from mpigran.analysis import plot_scaling
+        plot_scaling(curves, a.plot, "strong scaling (same state on P ranks)")
+
+
+if __name__ == "__main__":
+    main()
