@@ -130,30 +130,37 @@ ramp_time = 2000.0
 
 
 def test_cfbc_ramp_starts_at_the_grains_stress_and_ends_at_N(tmp_path):
-    """SPEC §7: a CFBC stage started far from balance launches the wall. With ramp_time
-    the applied stress starts at the grains' stress on the wall and goes geometrically
-    to N; the wall moves slowly (no launch) and the stress ends at N. Interrupted
+    """SPEC §7: a CFBC stage started far from balance launches the wall. Without a ramp
+    the grains' stress (~1e-3 here) throws the wall off at once under N = 1e-6: h grows
+    several times and the grains stop touching it. With ramp_time the applied stress
+    starts at the grains' stress and goes geometrically to N: the layer dilates slowly,
+    the grains keep carrying the applied stress, and the stage ends at N. Interrupted
     mid-ramp and restarted, the run is bitwise the uninterrupted one."""
-    scene = ramp_scene()
-    sim, _ = run(scene, tmp_path / "full")
-    s = open_run(tmp_path / "full").series
-    st = s["stage"] == 2
-    n0 = s["N"][s["stage"] == 1][-1]
-    assert n0 > 100 * RAMP_N
-    assert sim.engine.walls.state[1, K.WNSTRESS] == RAMP_N  # the target at the end
-    # the wall's vertical speed stays small against the shear speed's scale: no launch
-    h = s["h"][st]
-    t = s["time"][st]
-    assert np.max(np.abs(np.diff(h) / np.diff(t))) < 1e-3
-    # the layer followed the falling stress: it dilated
-    assert h[-1] > h[0]
-    sim2, finished = run(scene, tmp_path / "cut", until_step=int(s["step"][st][0]) + 20000)
+    def shear_series(out, ramp):
+        run(ramp_scene().with_overrides([f"stages.2.ramp_time={ramp}"]), out)
+        s = open_run(out).series
+        st = s["stage"] == 2
+        return s["h"][st], s["N"][st], s["step"][st], s["time"][st] - s["time"][st][0]
+
+    h, n, _, _ = shear_series(tmp_path / "no_ramp", 0.0)
+    assert n[0] > 100 * RAMP_N
+    assert h.max() > 2 * h[0] and np.median(n[1:]) == 0.0      # launched, left behind
+    h, n, steps, t = shear_series(tmp_path / "full", 2000.0)
+    assert h.max() < 1.1 * h[0] and h[-1] > h[0]                   # dilated, slowly
+    # halfway through the ramp the applied stress is sqrt(N0 N); the grains carry it
+    mid = int(np.searchsorted(t, 1000.0))
+    n_mid = math.sqrt(n[0] * RAMP_N)
+    assert n_mid / 3 < np.median(n[mid - 2:mid + 3]) < 3 * n_mid
+    cut = tmp_path / "cut"
+    _, finished = run(ramp_scene().with_overrides(["stages.2.ramp_time=2000.0"]), cut,
+                      until_step=int(steps[0]) + 20000)
     assert not finished
-    sim3 = Simulation(None, None, world=self_world(), progress=False,
-                      restart=str(tmp_path / "cut" / "checkpoint.h5"))
-    assert sim3.run()
-    sim3.close()
-    _equal_runs(tmp_path / "full", tmp_path / "cut")
+    sim = Simulation(None, None, world=self_world(), progress=False,
+                     restart=str(cut / "checkpoint.h5"))
+    assert sim.run()
+    sim.close()
+    assert sim.engine.walls.state[1, K.WNSTRESS] == RAMP_N
+    _equal_runs(tmp_path / "full", cut)
 
 
 def _audit(tmp_path, dt):
