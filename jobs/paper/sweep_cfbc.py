@@ -25,11 +25,20 @@ REDUCED = [(0.5, 1e-4, 1e-3, 0.02), (0.5, 1e-3, 1e-5, 0.2), (0.5, 1e-3, 1e-3, 0.
            (0.5, 1e-3, 1e-2, 0.2), (0.0, 1e-4, 1e-4, 0.02)]
 
 
+# the layer is prepared at nu = 0.84, where it pushes on the wall with N ~ 1e-2: the
+# applied stress is ramped down (or up) to N over the first tenth of the stage (SPEC §7:
+# a wall released far from balance is launched), and the steady state is read over the
+# second half
+RAMP_FRACTION = 0.1
+H = 24.0
+
+
 def points(spec, seed=1):
     return [Point(name=f"cfbc_mu{fmt(mu)}_v{fmt(v)}_N{fmt(n)}_s{seed}", scene=SCENE,
                   overrides=[f"contact.mu={mu}", f"grains.seed={seed}",
                              f"stages.2.velocity={v}", f"stages.2.normal_stress={n}",
-                             f"stages.2.strain={strain}"],
+                             f"stages.2.strain={strain}",
+                             f"stages.2.ramp_time={RAMP_FRACTION * strain * H / v:.6g}"],
                   done="shear_cfbc")
             for mu, v, n, strain in spec]
 
@@ -37,12 +46,12 @@ def points(spec, seed=1):
 def main(argv=None):
     ap = common_args(__doc__.splitlines()[0], "runs/sweep_cfbc")
     ap.add_argument("--strain", type=float, help="shear strain per run (override)")
-    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1])
     args = ap.parse_args(argv)
     spec = REDUCED if args.reduced else FULL
     if args.strain:
         spec = [(mu, v, n, args.strain) for mu, v, n, _ in spec]
-    return main_common(args, points(spec, args.seed))
+    return main_common(args, [p for seed in args.seeds for p in points(spec, seed)])
 
 
 if __name__ == "__main__":
