@@ -36,8 +36,9 @@ def energies(engine, world):
     ke = world.exact_sum(kinetic(g.G, g.C, g.n_own))
     el = world.exact_sum(contacts_cache[5])
     n = g.n_own
-    losses = [world.exact_sum(engine.F[:n, col]) for col in
-              (K.A_DAMP, K.A_FRIC, K.A_VISC, K.A_OPEN)]
+    F, C = engine.F, g.C
+    losses = [world.exact_sum(F[:n, K.A_DAMP]), world.exact_sum(F[:n, K.A_FRIC]),
+              world.exact_sum(C[:n, K.A_VISC]), world.exact_sum(F[:n, K.A_OPEN])]
     return (ke, el, *losses), contacts_cache
 
 

@@ -10,7 +10,8 @@ wherever it is evaluated and a grain's force the same sum.
 import numpy as np
 from numba import njit
 
-from .layout import (X, Y, VX, VY, W, R, IM, FX, FY, TQ, FDAMP, FFRIC, FOPEN, N_STEP_ACC,
+from .layout import (X, Y, VX, VY, W, R, IM, FX, FY, TQ, FDX, FDY, FDAMP, FFRIC, FOPEN,
+                     N_STEP_ACC,
                      WY, WVX, WVY, WOFF, P_KN, P_KS, P_GAMMA, P_MU, P_CLAMP,
                      P_DT, P_L, P_WALLR)
 from .exact import fix_add
@@ -50,15 +51,15 @@ def clear_forces(F, n):
 def pair_forces_frictional(G, F, pa, pb, S, prm, dth, A):
     """Forces of the listed pairs, added to both grains. ``dth``: the time by which the
     shear histories advance (dt; 0 to evaluate the current state, as LAMMPS's setup
-    does). ``A``: the force rows again, to accumulate the energy audit (each pair's
-    dashpot, slip and opening losses go to its lower-id grain, so every pair is counted
-    once on any number of ranks), or None: numba compiles a loop without the audit."""
+    does). ``A``: the force rows again, to accumulate the energy audit — each grain's
+    dashpot force (the integrator books its work over the step), and each pair's slip
+    and opening losses on its lower-id grain, so that every pair is counted once on any
+    number of ranks — or None: numba compiles a loop without the audit."""
     kn = prm[P_KN]
     ks = prm[P_KS]
     gam = prm[P_GAMMA]
     muk = prm[P_MU] / ks
     fmin = 0.0 if prm[P_CLAMP] != 0.0 else -np.inf
-    dt = prm[P_DT]
     L = prm[P_L]
     for k in range(pa.size):
         a = pa[k]
@@ -93,8 +94,12 @@ def pair_forces_frictional(G, F, pa, pb, S, prm, dth, A):
         F[a, FY] += fy
         F[a, TQ] += ft
         if A is not None:
-            A[a, FDAMP] += gam * meff * vn * vn * dt
+            fd = gam * meff * vn
+            A[a, FDX] -= fd * nx
+            A[a, FDY] -= fd * ny
             A[a, FFRIC] += loss
+            A[b, FDX] += fd * nx
+            A[b, FDY] += fd * ny
         F[b, FX] -= fx
         F[b, FY] -= fy
         F[b, TQ] += ft
@@ -107,7 +112,6 @@ def pair_forces_frictionless(G, F, pa, pb, prm, A):
     kn = prm[P_KN]
     gam = prm[P_GAMMA]
     fmin = 0.0 if prm[P_CLAMP] != 0.0 else -np.inf
-    dt = prm[P_DT]
     L = prm[P_L]
     for k in range(pa.size):
         a = pa[k]
@@ -130,7 +134,11 @@ def pair_forces_frictionless(G, F, pa, pb, prm, A):
         F[a, FX] += fx
         F[a, FY] += fy
         if A is not None:
-            A[a, FDAMP] += gam * meff * vn * vn * dt
+            fd = gam * meff * vn
+            A[a, FDX] -= fd * nx
+            A[a, FDY] -= fd * ny
+            A[b, FDX] += fd * nx
+            A[b, FDY] += fd * ny
         F[b, FX] -= fx
         F[b, FY] -= fy
 

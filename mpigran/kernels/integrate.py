@@ -8,7 +8,7 @@ step a grain leaves it, and the displacement check for the neighbour list.
 """
 from numba import njit
 
-from .layout import (X, Y, VX, VY, W, R, IM, II, FX, FY, TQ, M, XREF,
+from .layout import (X, Y, VX, VY, W, R, IM, II, FX, FY, TQ, FDX, FDY, A_DAMP, M, XREF,
                      YREF, A_VISC, P_DT, P_L, P_VISC,
                      WY, WVX, WVY, WOFF, WMASS, WMODE, WNSTRESS, WFX, WFY, WYREF, WOFFREF,
                      WWORK, FREE_X, CFBC)
@@ -37,10 +37,15 @@ def _drift(G, C, i, vx, vy, dt, L):
 @njit(cache=True, error_model="numpy")
 def close_step(G, F, C, n_own, prm, frictional, fused, kick):
     """Turn the accumulated contact forces into totals (contacts, then the background
-    viscous force, whose loss it books), close the step with a half kick and, if
-    ``fused``, open the next (half kick, drift, wrap). Returns the largest squared
-    displacement since the last build (0 unless fused). ``kick=False`` only forms the
-    totals (the start of a run)."""
+    viscous force), close the step with a half kick and, if ``fused``, open the next
+    (half kick, drift, wrap). Returns the largest squared displacement since the last
+    build (0 unless fused). ``kick=False`` only forms the totals (the start of a run).
+
+    The closing kick books the audit's dashpot and viscous losses as the work of those
+    forces over the step, -F . v dt with the closing velocity v^(n+1): the forces see the
+    half-step velocity, and F(v^(n+1/2)) . v^(n+1) dt is what velocity Verlet really
+    dissipates, to second order in dt (|F| |v| dt with the half-step velocity squared
+    would book a first-order surplus of its own, ~2.5% of a pair's loss at t_col/50)."""
     h = 0.5 * prm[P_DT]
     dt = prm[P_DT]
     L = prm[P_L]
@@ -51,17 +56,17 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick):
         vy = G[i, VY]
         fx = F[i, FX]
         fy = F[i, FY]
+        cm = 0.0
         if c != 0.0:
             cm = c * C[i, M]
             fx -= cm * vx
             fy -= cm * vy
-            if kick:
-                F[i, A_VISC] += cm * (vx * vx + vy * vy) * dt
         F[i, FX] = fx
         F[i, FY] = fy
         tq = 0.0
         w = 0.0
         ii = 0.0
+        ci = 0.0
         if frictional:
             tq = -G[i, R] * F[i, TQ]
             if c != 0.0:
@@ -70,17 +75,23 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick):
                 w = G[i, W]
                 ci = c / G[i, II]
                 tq -= ci * w
-                if kick:
-                    F[i, A_VISC] += ci * w * w * dt
             F[i, TQ] = tq
         if not kick:
             continue
         im = G[i, IM]
+        vxh = vx
+        vyh = vy
         vx = vx + h * fx * im
         vy = vy + h * fy * im
+        F[i, A_DAMP] -= (F[i, FDX] * vx + F[i, FDY] * vy) * dt
+        if c != 0.0:
+            C[i, A_VISC] += cm * (vxh * vx + vyh * vy) * dt
         if frictional:
             ii = G[i, II]
-            w = G[i, W] + h * tq * ii
+            wh = G[i, W]
+            w = wh + h * tq * ii
+            if c != 0.0:
+                C[i, A_VISC] += ci * wh * w * dt
         if fused:
             vx = vx + h * fx * im
             vy = vy + h * fy * im

@@ -11,20 +11,23 @@ with one fancy index. Module-level integers are compile-time constants to numba.
 X, Y, VX, VY, W, R, IM, II = range(8)
 NG = 8
 # F: what the pair loop adds to both grains of a pair. FX, FY, FT (the sum of tangential
-# forces; the torque is -R FT) are cleared every step, and after the closing half kick
-# hold the total force and torque (TQ). A_DAMP, A_FRIC, A_OPEN, A_VISC are the grain's
-# cumulative energy audit: dashpot loss, slip loss, spring energy dropped by contacts that
-# opened (half of each pair's to each grain) and background viscous loss. They travel
-# with the grain; keeping them in F spares the integrator a write to C every step.
-FX, FY, TQ, A_DAMP, A_FRIC, A_OPEN, A_VISC = range(7)
+# forces; the torque is -R FT) and FDX, FDY (the normal dashpot part of FX, FY, for the
+# audit) are cleared every step, and after the closing half kick FX, FY, TQ hold the
+# total force and torque. A_DAMP, A_FRIC, A_OPEN are the grain's cumulative energy audit:
+# dashpot loss (booked at the closing half kick as the work of the dashpot force over
+# the step, -F_d . v dt with the step's closing velocity: this discrete work is what
+# velocity Verlet dissipates, to second order), slip loss and the spring energy dropped
+# by contacts that opened. They travel with the grain; keeping them in F spares the
+# integrator a write to C every step.
+FX, FY, TQ, FDX, FDY, A_DAMP, A_FRIC, A_OPEN = range(8)
 NF = 8
-N_STEP_ACC = 3          # FX, FY, TQ: cleared before each force evaluation
+N_STEP_ACC = 5          # FX, FY, TQ, FDX, FDY: cleared before each force evaluation
 FDAMP, FFRIC, FOPEN = A_DAMP, A_FRIC, A_OPEN
-AUDIT_COLS = (A_DAMP, A_FRIC, A_OPEN, A_VISC)
 # C: mass and position at the last neighbour-list build (read every step, written at
-# builds)
-M, XREF, YREF = range(3)
+# builds), and the cumulative loss to the background viscous damping (relaxations)
+M, XREF, YREF, A_VISC = range(4)
 NC = 4
+AUDIT_F = (A_DAMP, A_FRIC, A_OPEN)
 
 # wall state vector: one row per wall (0 bottom, 1 top). WFX, WFY: force of the grains
 # on the wall (globally, exactly summed); WYREF, WOFFREF: position at the last
