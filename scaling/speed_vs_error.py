@@ -62,7 +62,8 @@ def restitution(dt, nphase=32, v0=0.1):
                 break
         G = e.grains.G
         i0, i1 = np.argsort(e.grains.ids[:2])
-        out.append(-(G[i1, K.VX] - G[i0, K.VX]) / v0)
+        # approach at relative speed v0, part at e_n v0
+        out.append((G[i1, K.VX] - G[i0, K.VX]) / v0)
     return float(np.mean(out)) / math.exp(-TC / 2) - 1.0
 
 
