@@ -12,7 +12,7 @@ import time
 import numpy as np
 from mpi4py import MPI
 
-from .kernels.exact import exact_sum, exact_partials, fix_merge, fix_value, FIX_LEN
+from .kernels.exact import exact_sum, exact_partials, fix_merge_ranks, FIX_LEN
 from .kernels import layout as K
 from .kernels.integrate import open_step, close_step, walls_open, walls_close
 from .kernels.loop import local_forces
@@ -137,6 +137,8 @@ class StripDomain:
                        "steps": 0}
         self.comm = world.comm
         self._wall_buf = np.zeros((self.P, 4, FIX_LEN), np.int64)
+        self._dmax = np.zeros(1)
+        self._dmax_all = np.zeros(1)
 
     # ---- layout ----------------------------------------------------------------------
     def owner(self, x):
@@ -272,13 +274,7 @@ class StripDomain:
         """Global wall forces from every rank's fixed-point accumulators: integer sums,
         so the walls move identically on every rank and for any rank count."""
         self.comm.Allgather(accs, self._wall_buf)
-        tot = np.zeros((4, FIX_LEN), np.int64)
-        for r in range(self.P):
-            for a in range(4):
-                fix_merge(tot[a], self._wall_buf[r, a])
-        for side in range(Wst.shape[0]):
-            Wst[side, K.WFX] = fix_value(tot[2 * side])
-            Wst[side, K.WFY] = fix_value(tot[2 * side + 1])
+        fix_merge_ranks(self._wall_buf, Wst, K.WFX, K.WFY)
 
     def advance(self, e, nsteps):
         """The single-rank compiled loop, step by step, with the exchanges between.
@@ -298,7 +294,10 @@ class StripDomain:
         tm["compute"] += t1 - t0
         for k in range(nsteps):
             t0 = clock()
-            need = self.comm.allreduce(d, op=MPI.MAX) > e._lim2 or dw > e._lim2
+            # buffer-based (a pickled allreduce of one float costs 5x more here)
+            self._dmax[0] = d
+            self.comm.Allreduce(self._dmax, self._dmax_all, op=MPI.MAX)
+            need = self._dmax_all[0] > e._lim2 or dw > e._lim2
             t1 = clock()
             tm["reduce"] += t1 - t0
             if need:

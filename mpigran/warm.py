@@ -30,3 +30,6 @@ def warm():
         energies(e, w1)
         coordination(e, w1)
         contact_forces(e)
+    # the multi-rank reduction of the wall forces (not reached on one rank)
+    from .kernels.exact import fix_merge_ranks, FIX_LEN
+    fix_merge_ranks(np.zeros((2, 4, FIX_LEN), np.int64), np.zeros((2, K.NW)), K.WFX, K.WFY)

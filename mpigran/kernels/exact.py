@@ -151,3 +151,17 @@ def fix_value(acc):
     if acc[2] != 0:
         return np.nan
     return acc[0] / FIX_HI + acc[1] / FIX_LO
+
+
+@njit(cache=True)
+def fix_merge_ranks(parts, Wst, cfx, cfy):
+    """Merge every rank's fixed-point wall accumulators (``parts[r, 2 side + c]``) and
+    set each wall's force columns ``cfx``, ``cfy`` in ``Wst`` from the exact totals."""
+    tot = np.zeros(parts.shape[1:], np.int64)
+    for r in range(parts.shape[0]):
+        for a in range(parts.shape[1]):
+            fix_merge(tot[a], parts[r, a])
+    for side in range(Wst.shape[0]):
+        Wst[side, cfx] = fix_value(tot[2 * side])
+        Wst[side, cfy] = fix_value(tot[2 * side + 1])
+
