@@ -443,6 +443,16 @@ def _slot(key, mask):
     return np.int64((h >> np.uint64(20)) & np.uint64(mask))
 
 
+@njit(cache=True, inline="always")
+def _pair_slot(key, mask):
+    # by the lower id first: a grain's few histories share a cache line, and the lookups,
+    # made in the list's spatial order, touch the table where neighbours' ids fall
+    # (ids are spatially correlated in generated and LAMMPS-made states) instead of at
+    # random; linear probing absorbs the clustering (load <= 1/2)
+    a = key >> 31
+    return np.int64(((a << 2) + (key & 3)) & mask)
+
+
 @njit(cache=True)
 def history_table(keys, s):
     """Open-addressing hash table of (key, s); a repeated key (the two grains' copies of
@@ -454,7 +464,7 @@ def history_table(keys, s):
     tk = np.full(cap, -1, np.int64)
     ts = np.zeros(cap)
     for n in range(keys.size):
-        h = _slot(keys[n], mask)
+        h = _pair_slot(keys[n], mask)
         while tk[h] != -1 and tk[h] != keys[n]:
             h = (h + 1) & mask
         tk[h] = keys[n]
@@ -472,7 +482,7 @@ def lookup_history(ids_a, ids_b, tk, ts, out, found):
         a = ids_a[k]
         b = ids_b[k]
         key = min(a, b) * KEY_SHIFT + max(a, b)
-        h = _slot(key, mask)
+        h = _pair_slot(key, mask)
         v = 0.0
         while tk[h] != -1:
             if tk[h] == key:
