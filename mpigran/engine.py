@@ -160,7 +160,8 @@ class Engine:
                 far = dx * dx + dy * dy > self.prm[K.P_CELL] ** 2
                 raise SimulationError(
                     f"step {self.step}: grain(s) {g.ids[:n][far][:5].tolist()} moved "
-                    "farther than a neighbour cutoff since the last neighbour-list build")
+                    "farther than a neighbour cutoff since the last neighbour-list build"
+                    + self._speed_note())
             g.C[:n, K.XREF] = g.G[:n, K.X]
             g.C[:n, K.YREF] = g.G[:n, K.Y]
             w.state[:, K.WYREF] = w.state[:, K.WY]
@@ -198,8 +199,21 @@ class Engine:
         if lost:
             raise SimulationError(
                 f"step {self.step}: {lost} contact histories lost at a "
-                "neighbour-list rebuild (a grain moved farther than skin/2)")
+                "neighbour-list rebuild (a grain moved farther than skin/2)"
+                + self._speed_note())
         self.rebuilds += 1
+
+    def _speed_note(self):
+        """The diagnosis of a grain that outran the lists: its speed against the skin."""
+        g = self.grains
+        n = g.n_own
+        v2 = float(np.max(g.G[:n, K.VX] ** 2 + g.G[:n, K.VY] ** 2, initial=0.0))
+        if self.domain is not None:
+            v2 = self.domain.world.max(v2)
+        step = math.sqrt(v2) * self.dt
+        return (f"; the fastest grain moves {step:.3g} per step (skin/2 = "
+                f"{0.5 * self.skin:g}): an unstable integration — reduce run.dt (now "
+                f"{self.dt:.4g}) — or a grain shot out by a huge overlap")
 
     def ensure_force_capacity(self):
         cap = self.grains.ids.size

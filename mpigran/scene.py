@@ -125,6 +125,7 @@ class Init:
     bottom_wall_types: tuple[int, ...] = (2,)
     top_wall_types: tuple[int, ...] = (3,)
     tile_x: int = 1
+    soft_start: bool = False
 
 
 @dataclass(frozen=True)
@@ -494,6 +495,7 @@ _INIT = (
     ("bottom_wall_types", _types, (2,)),
     ("top_wall_types", _types, (3,)),
     ("tile_x", _POS_INT, 1),
+    ("soft_start", _bool, False),
 )
 _OUTPUT = (
     ("series_every", _POS_INT, 100),

@@ -13,12 +13,12 @@ import numpy as np
 
 from . import __version__
 from .domain import world as _world, StripDomain
-from .engine import Engine
+from .engine import Engine, collision_time
 from .io import RunFile, write_checkpoint, read_checkpoint
 from .kernels import layout as K
 from .measure import series_row, grain_area
 from .protocols import make_stage
-from .scene import parse_scene
+from .scene import parse_scene, SceneError
 from .system import build_system
 from .walls import Walls
 
@@ -82,6 +82,8 @@ class Simulation:
         self.y0 = sysm.y_origin
         self.engine = self._make_engine(sysm.grains, sysm.walls, sysm.length, sysm.rmax,
                                         sysm.y_origin, sysm.dt)
+        if not self.scene.init.soft_start:
+            self._refuse_overlaps()
         self.stage_index = 0
         self.prog = {}
         self.stage_rows = []
@@ -95,8 +97,38 @@ class Simulation:
             self._logf = open(os.path.join(self.out_dir, "log.txt"), "w")
         self.log(f"mpigran {__version__}: {self.scene.name}, {sysm.grains.n_own} grains, "
                  f"l = {sysm.length:.6g}, dt = {sysm.dt:.6g}, {self.world.size} rank(s)")
+        c = self.scene.contact
+        m_min = -float(self.world.max(-self.engine.grains.ccol(K.M).min(initial=np.inf)))
+        if collision_time(c.kn, c.gamma, 0.5 * m_min) is None:
+            self.log(f"warning: gamma = {c.gamma:g} is above critical damping for the "
+                     f"lightest pair (2 sqrt(2 kn / m) = {2 * np.sqrt(2 * c.kn / m_min):.4g}): "
+                     "contacts do not bounce, t_col and e_n = exp(-gamma t_col / 2) do not "
+                     "apply, and dt was set from the stability limit")
         (ke, el) = self._energies0()
         self.audit_origin = (ke, el)
+
+    MAX_OVERLAP = 0.2
+
+    def _refuse_overlaps(self):
+        """An initial state whose worst overlap exceeds 20% of the smaller radius would
+        start with forces far beyond any packing's (a wrong radius column, a state from
+        another code's units): refused before anything is written, naming the pair."""
+        from .kernels.measure import worst_overlap
+        e = self.engine
+        g, w = e.grains, e.walls
+        q, a, b, isw = worst_overlap(g.G, g.n_own, e.pa, e.pb, e.wi, e.wk, w.gx, w.side,
+                                     w.state, e.prm)
+        ida = int(g.ids[a]) if a >= 0 else -1
+        idb = int(w.ids[b] if isw else g.ids[b]) if b >= 0 else -1
+        worst = max(self.world.gather((float(q), ida, idb, int(isw))) or [(0.0, -1, -1, 0)])
+        q, ida, idb, isw = self.world.bcast(worst)
+        if q > self.MAX_OVERLAP:
+            what = "wall grain" if isw else "grain"
+            raise SceneError(
+                f"init.soft_start: grains overlap by up to {100 * q:.0f}% of the smaller "
+                f"radius (grain {ida} and {what} {idb}; the limit is "
+                f"{100 * self.MAX_OVERLAP:.0f}%): check the initial state, or set "
+                "init.soft_start = true and relax it with damping first")
 
     def _energies0(self):
         from .measure import energies
@@ -165,12 +197,39 @@ class Simulation:
 
     def _write_row(self):
         row = self.measure_row()
+        self._check_energy(row)
         self.stage_rows.append({k: row[k] for k in ("nu", "Z", "Z_nr", "N", "sigma",
                                                      "N_bottom", "sigma_bottom", "h",
                                                      "kinetic_energy")})
         if self.run_file is not None:
             self.run_file.append_series(row)
         return row
+
+    def _check_energy(self, row):
+        """Stop a run that creates energy: the grains' kinetic + elastic energy cannot
+        exceed what the initial state and the walls' work supplied, less the losses
+        booked (all of them are >= 0). Integration error is a few per cent of the work;
+        an unstable integration (dt too large for the stiffest mode, or a stiff mode the
+        stability estimate did not foresee) grows without bound and is caught here at
+        the first output, with the numbers, before it produces garbage or a NaN."""
+        from .engine import SimulationError
+        ke0, el0 = self.audit_origin
+        now = row["energy_kinetic"] + row["energy_elastic"]
+        work = row["work_walls"]
+        losses = 0.0
+        if self.engine.audit:
+            losses = sum(row[k] for k in ("loss_damping", "loss_friction", "loss_viscous",
+                                          "loss_opening"))
+        created = now - (ke0 + el0 + work - losses)
+        scale = ke0 + el0 + abs(work) + losses
+        n = max(1, getattr(self, "n_grains", 1))
+        if created > 0.5 * scale + 1e-15 * n:
+            msg = (f"step {self.engine.step}: energy is being created — kinetic + elastic "
+                   f"{now:.4g} against {ke0 + el0 + work:.4g} supplied by the initial "
+                   f"state and the walls and {losses:.4g} lost: the integration is "
+                   f"unstable; reduce run.dt (now {self.engine.dt:.4g})")
+            self.log("error: " + msg)
+            raise SimulationError(msg)
 
     def collect(self, contacts=False):
         """Owned grains of every rank on rank 0, sorted by id (None elsewhere)."""

@@ -78,6 +78,7 @@ mu = 0.5
 dt = {dt!r}
 [init]
 lammps_data = "../../../shared/bench/c24.data.gz"
+soft_start = true
 [output]
 series_every = 100
 [[stages]]

@@ -58,3 +58,99 @@ def test_dt_above_the_stability_limit_is_refused_naming_the_limit(tmp_path):
     with pytest.raises(SceneError, match=r"run.dt: .*stability limit"):
         _sim(tmp_path, ["run.dt=0.5"])
     assert not any(tmp_path.iterdir())
+
+
+def _data_file(tmp_path, extra_atoms, length=12.0):
+    """A LAMMPS data file: a row of 12 wall grains at y = 0 and at y = 8, and the given
+    free grains (id, diameter, x, y)."""
+    atoms = []
+    k = 100
+    for i in range(12):
+        atoms.append(f"{k} 2 1.0 1.0 {i + 0.5} 0.0 0.0"); k += 1
+        atoms.append(f"{k} 3 1.0 1.0 {i + 0.5} 8.0 0.0"); k += 1
+    for gid, dia, x, y in extra_atoms:
+        atoms.append(f"{gid} 1 {dia} 1.0 {x} {y} 0.0")
+    text = (f"test\n\n{len(atoms)} atoms\n3 atom types\n\n0 {length} xlo xhi\n"
+            "-1 9 ylo yhi\n-0.5 0.5 zlo zhi\n\nAtoms # sphere\n\n" + "\n".join(atoms) + "\n")
+    p = tmp_path / "state.data"
+    p.write_text(text)
+    return p
+
+
+def _data_scene(path, extra=""):
+    return f"""
+name = "overlaps"
+[init]
+lammps_data = "{path}"
+{extra}
+[[stages]]
+type = "shear_cvbc"
+velocity = 0.01
+steps = 100
+"""
+
+
+def test_initial_overlap_beyond_20pct_refused_naming_the_pair(tmp_path):
+    """Grains 1 and 2 (radius 0.5) 0.65 apart overlap by 0.35 = 70% of a radius; grain 3
+    sits clear. Refused with both ids, nothing written; accepted with a soft start."""
+    data = _data_file(tmp_path, [(1, 1.0, 3.0, 4.0), (2, 1.0, 3.65, 4.0),
+                                 (3, 1.0, 8.0, 4.0)])
+    out = tmp_path / "run"
+    with pytest.raises(SceneError, match=r"init.soft_start: .*70%.*grain 1 and grain 2"):
+        Simulation(parse_scene(_data_scene(data), "."), out, world=self_world(),
+                   progress=False)
+    assert not out.exists()
+    sim = Simulation(parse_scene(_data_scene(data, "soft_start = true"), "."), out,
+                     world=self_world(), progress=False)
+    sim.close()
+    # a grain pressed 30% of its radius into a wall grain is refused as well
+    data = _data_file(tmp_path, [(1, 1.0, 4.5, 0.85)])
+    with pytest.raises(SceneError, match=r"30%.*grain 1 and wall grain"):
+        Simulation(parse_scene(_data_scene(data), "."), tmp_path / "run2",
+                   world=self_world(), progress=False)
+    # 10% is a dense packing, not an error
+    data = _data_file(tmp_path, [(1, 1.0, 3.0, 4.0), (2, 1.0, 3.95, 4.0)])
+    Simulation(parse_scene(_data_scene(data), "."), tmp_path / "run3", world=self_world(),
+               progress=False).close()
+
+
+def test_energy_created_from_nothing_stops_the_run(tmp_path):
+    """Energy that neither the initial state nor the walls supplied (velocities put in
+    behind the audit's back, as an unstable integration would) stops the run at the next
+    output with the numbers."""
+    sim = _sim(tmp_path)
+    g = sim.engine.grains
+    rng = np.random.default_rng(0)
+    g.G[:g.n_own, K.VX] = rng.normal(0.0, 0.05, g.n_own)
+    with pytest.raises(SimulationError, match=r"step 50: energy is being created.*reduce run.dt"):
+        sim.run()
+    sim.close()
+
+
+@pytest.mark.parametrize("factor", [0.6, 1.0, 3.0])
+def test_unstable_dt_stops_with_a_diagnosis(tmp_path, factor):
+    """A dt past what the packing takes (forced here past the refusal, which allows 0.3
+    of the single-pair limit) blows up within a few hundred steps; the first check to
+    see it (a grain outrunning the lists, lost histories, or the energy balance) stops
+    the run and names dt as the suspect."""
+    from mpigran.engine import stability_limit
+    sim = _sim(tmp_path)
+    sim.engine.prm[K.P_DT] = factor * stability_limit(1.0, 0.5, 1.0, 1.0)
+    with pytest.raises(SimulationError, match=r"(unstable integration|unstable).*reduce run.dt"):
+        sim.run()
+    sim.close()
+
+
+def test_no_false_alarm_in_a_stable_run(tmp_path):
+    sim = _sim(tmp_path)
+    assert sim.run()
+    sim.close()
+
+
+def test_overdamped_contacts_are_said_to_be(tmp_path):
+    """gamma beyond critical damping (2 sqrt(2 kn/m) = 2.83 for unit masses): the t_col
+    and e_n formulas no longer apply, and the log says so."""
+    sim = _sim(tmp_path, ["contact.gamma=4.0"])
+    sim.close()
+    log = (tmp_path / "log.txt").read_text()
+    assert "above critical damping" in log and "do not apply" in log

@@ -26,6 +26,7 @@ dt = 0.02
 [init]
 lammps_data = "{BENCH}"
 tile_x = {{k}}
+soft_start = true
 [output]
 series_every = 100
 [[stages]]

@@ -4,7 +4,7 @@ import numpy as np
 from numba import njit
 
 from .contact import pair_gap, wall_gap
-from .layout import (Y, VX, VY, W, M, IM, II, WVX, WVY, P_KN, P_KS, P_GAMMA, P_L,
+from .layout import (Y, VX, VY, W, R, M, IM, II, WVX, WVY, P_KN, P_KS, P_GAMMA, P_L,
                      P_WALLR)
 
 
@@ -208,3 +208,31 @@ def insane_grains(G, n_own, y_bottom, y_top):
             kind[m] = 2
             m += 1
     return out[:m].copy(), kind[:m].copy()
+
+
+@njit(cache=True)
+def worst_overlap(G, n_own, pa, pb, wi, wk, wgx, wside, Wst, prm):
+    """The largest overlap of a contact with an owned grain, relative to the smaller
+    radius of the two: (ratio, row a, row or wall index b, 1 if b is a wall grain)."""
+    L = prm[P_L]
+    rw = prm[P_WALLR]
+    best, ba, bb, bw = 0.0, -1, -1, 0
+    for k in range(pa.size):
+        a = pa[k]
+        b = pb[k]
+        if a >= n_own and b >= n_own:
+            continue
+        dx, dy, rs, d2 = pair_gap(G, a, b, L)
+        if d2 < rs * rs:
+            q = (rs - np.sqrt(d2)) / min(G[a, R], G[b, R])
+            if q > best:
+                best, ba, bb, bw = q, a, b, 0
+    for k in range(wi.size):
+        i = wi[k]
+        dx, dy, rs, d2, side = wall_gap(G, i, wk[k], wgx, wside, Wst, L, rw)
+        if d2 < rs * rs:
+            q = (rs - np.sqrt(d2)) / min(G[i, R], rw)
+            if q > best:
+                best, ba, bb, bw = q, i, wk[k], 1
+    return best, ba, bb, bw
+
