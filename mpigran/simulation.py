@@ -5,6 +5,7 @@ from runs on different rank counts compare directly.
 """
 import json
 import os
+import shutil
 import signal
 import sys
 import time
@@ -14,7 +15,7 @@ import numpy as np
 from . import __version__
 from .domain import world as _world, StripDomain
 from .engine import Engine, collision_time
-from .io import RunFile, write_checkpoint, read_checkpoint
+from .io import InputError, RunFile, write_checkpoint, read_checkpoint
 from .kernels import layout as K
 from .measure import series_row, grain_area
 from .protocols import make_stage
@@ -75,7 +76,33 @@ class Simulation:
                       domain=dom, rmax=rmax, y_origin=y0, from_refs=from_refs,
                       prime=prime, audit=self.scene.output.energy_audit)
 
+    def _check_out_dir(self):
+        """Before any work: the output directory must be creatable and writable, with
+        room for a few checkpoints (a disk that fills hours into a run loses them)."""
+        msg = None
+        if self.world.root:
+            out = os.path.abspath(self.out_dir)
+            parent = out
+            while not os.path.exists(parent):
+                parent = os.path.dirname(parent)
+            if not os.path.isdir(parent):
+                msg = f"{parent} is a file, not a directory"
+            elif not os.access(parent, os.W_OK | os.X_OK):
+                msg = f"{parent} is not writable"
+            else:
+                g = self.scene.grains
+                n = (g.count or 0) * self.scene.init.tile_x
+                need = 10e6 + 4 * 400.0 * n      # ~400 bytes a grain per checkpoint
+                free = shutil.disk_usage(parent).free
+                if free < need:
+                    msg = (f"only {free / 1e6:.0f} MB free on the disk of {parent}, "
+                           f"{need / 1e6:.0f} MB needed for checkpoints")
+        msg = self.world.bcast(msg)
+        if msg:
+            raise InputError(self.out_dir, f"cannot write the run there: {msg}")
+
     def _fresh(self):
+        self._check_out_dir()
         sysm = build_system(self.scene)
         self.length = sysm.length
         self.rmax = sysm.rmax
@@ -347,6 +374,13 @@ class Simulation:
         from .kernels.measure import insane_grains
         e = self.engine
         g, st = e.grains, e.walls.state
+        n_now = int(self.world.int_sum(np.array([g.n_own]))[0])
+        if n_now != self.n_grains:
+            # cannot happen by design (migration hands every grain over); checked anyway
+            msg = (f"step {e.step}: {self.n_grains - n_now} grain(s) lost between ranks "
+                   f"({n_now} owned, {self.n_grains} in the run)")
+            self.log("error: " + msg)
+            raise SimulationError(msg)
         idx, kind = insane_grains(g.G, g.n_own, st[0, K.WY], st[1, K.WY])
         bad = self.world.gather((g.ids[idx], kind))
         msg = None
