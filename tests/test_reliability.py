@@ -154,3 +154,31 @@ def test_overdamped_contacts_are_said_to_be(tmp_path):
     sim.close()
     log = (tmp_path / "log.txt").read_text()
     assert "above critical damping" in log and "do not apply" in log
+
+
+def test_unwritable_output_refused_before_any_work(tmp_path):
+    """An --out under a regular file (or on a full disk) is refused at once, one line,
+    exit 2, before the state is even built."""
+    import subprocess
+    import sys
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    scene = tmp_path / "s.toml"
+    scene.write_text(SCENE)
+    r = subprocess.run([sys.executable, "-m", "mpigran", "run", str(scene), "--out",
+                        str(blocker / "run"), "--quiet"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot write the run there" in lines[0], r.stderr
+    assert "is a file, not a directory" in lines[0]
+
+
+def test_a_vanished_grain_stops_the_run(tmp_path):
+    """No grain is ever lost silently: the global grain count is checked at every
+    output (here a grain is removed behind the engine's back)."""
+    sim = _sim(tmp_path)
+    sim.engine.grains.n_own -= 1
+    with pytest.raises(SimulationError, match=r"1 grain\(s\) lost"):
+        sim.run()
+    sim.close()
