@@ -22,6 +22,19 @@ from .kernels.neighbors import (find_pairs, split_radius, find_wall_pairs, owned
                                 lost_histories)
 
 
+def history_rows(ids, n, pa, pb, S, wi, wk, WS, wall_ids):
+    """(owner id, partner id, s) of every history copy of the n owned grains, sorted."""
+    nz = S != 0.0
+    pa, pb, sv = pa[nz], pb[nz], S[nz]
+    own_a, own_b = pa < n, pb < n
+    wnz = WS != 0.0
+    hi = np.concatenate([ids[pa[own_a]], ids[pb[own_b]], ids[wi[wnz]]])
+    hj = np.concatenate([ids[pb[own_a]], ids[pa[own_b]], wall_ids[wk[wnz]]])
+    hs = np.concatenate([sv[own_a], sv[own_b], WS[wnz]])
+    order = np.lexsort((hj, hi))
+    return hi[order], hj[order], hs[order]
+
+
 class SimulationError(RuntimeError):
     """A run that cannot go on (instability, a lost grain or contact)."""
 
@@ -125,16 +138,20 @@ class Engine:
     def history_rows(self):
         """One row per (owned grain, partner) copy: (owner id, partner id, s), sorted."""
         g = self.grains
+        return history_rows(g.ids, g.n_own, self.pa, self.pb, self.S, self.wi, self.wk,
+                            self.WS, self.walls.ids)
+
+    def saved_state(self):
+        """Copies of everything a checkpoint of this moment needs (per rank, cheap: no
+        sorting), for ``Simulation`` to write the last good state after a failure."""
+        g = self.grains
         n = g.n_own
-        nz = self.S != 0.0
-        pa, pb, sv = self.pa[nz], self.pb[nz], self.S[nz]
-        own_a, own_b = pa < n, pb < n
-        wnz = self.WS != 0.0
-        hi = np.concatenate([g.ids[pa[own_a]], g.ids[pb[own_b]], g.ids[self.wi[wnz]]])
-        hj = np.concatenate([g.ids[pb[own_a]], g.ids[pa[own_b]], self.walls.ids[self.wk[wnz]]])
-        hs = np.concatenate([sv[own_a], sv[own_b], self.WS[wnz]])
-        order = np.lexsort((hj, hi))
-        return hi[order], hj[order], hs[order]
+        return {"ids": g.ids[:g.n_tot].copy(), "n_own": n, "G": g.G[:n].copy(),
+                "C": g.C[:n].copy(), "F": self.F[:n].copy(), "pa": self.pa.copy(),
+                "pb": self.pb.copy(), "S": self.S.copy(), "wi": self.wi.copy(),
+                "wk": self.wk.copy(), "WS": self.WS.copy(),
+                "walls": self.walls.state.copy(), "step": self.step,
+                "rebuilds": self.rebuilds}
 
     def _strip_geometry(self):
         if self.domain is None:

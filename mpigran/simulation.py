@@ -14,7 +14,7 @@ import numpy as np
 
 from . import __version__
 from .domain import world as _world, StripDomain
-from .engine import Engine, collision_time
+from .engine import Engine, SimulationError, collision_time, history_rows
 from .io import InputError, RunFile, write_checkpoint, read_checkpoint
 from .kernels import layout as K
 from .measure import series_row, grain_area
@@ -251,22 +251,27 @@ class Simulation:
         scale = ke0 + el0 + abs(work) + losses
         n = max(1, getattr(self, "n_grains", 1))
         if created > 0.5 * scale + 1e-15 * n:
-            msg = (f"step {self.engine.step}: energy is being created — kinetic + elastic "
-                   f"{now:.4g} against {ke0 + el0 + work:.4g} supplied by the initial "
-                   f"state and the walls and {losses:.4g} lost: the integration is "
-                   f"unstable; reduce run.dt (now {self.engine.dt:.4g})")
-            self.log("error: " + msg)
-            raise SimulationError(msg)
+            self._fail(f"step {self.engine.step}: energy is being created — kinetic + "
+                       f"elastic {now:.4g} against {ke0 + el0 + work:.4g} supplied by the "
+                       f"initial state and the walls and {losses:.4g} lost: the "
+                       f"integration is unstable; reduce run.dt (now {self.engine.dt:.4g})")
 
-    def collect(self, contacts=False):
-        """Owned grains of every rank on rank 0, sorted by id (None elsewhere)."""
+    def collect(self, saved=None):
+        """Owned grains of every rank on rank 0, sorted by id (None elsewhere): of the
+        current state, or of one kept by ``Engine.saved_state``."""
         e = self.engine
-        g = e.grains
-        n = g.n_own
-        mine = {"ids": g.ids[:n].copy(), "G": g.G[:n].copy(), "C": g.C[:n].copy(),
-                "F": e.F[:n].copy()}
-        hi, hj, hs = e.history_rows()
-        mine["hist"] = (hi, hj, hs)
+        if saved is None:
+            g = e.grains
+            n = g.n_own
+            mine = {"ids": g.ids[:n].copy(), "G": g.G[:n].copy(), "C": g.C[:n].copy(),
+                    "F": e.F[:n].copy(), "hist": e.history_rows()}
+        else:
+            n = saved["n_own"]
+            mine = {"ids": saved["ids"][:n], "G": saved["G"], "C": saved["C"],
+                    "F": saved["F"],
+                    "hist": history_rows(saved["ids"], n, saved["pa"], saved["pb"],
+                                         saved["S"], saved["wi"], saved["wk"], saved["WS"],
+                                         e.walls.ids)}
         parts = self.world.gather(mine)
         if parts is None:
             return None
@@ -323,26 +328,53 @@ class Simulation:
                                    "y": w.state[w.side, K.WY], "side": w.side,
                                    "state": w.state, "length": np.array([self.length])})
 
-    def checkpoint(self):
-        st = self.collect()
+    def checkpoint(self, good=None):
+        """checkpoint.h5 of the current state, or of the last good one (``good``: what
+        ``_keep_good`` kept at the last output that passed the checks)."""
+        saved, meta = good if good is not None else (None, None)
+        st = self.collect(saved)
         if self.run_file is None:
             return
         self.run_file.flush()
         e = self.engine
         w = e.walls
         hi, hj, hs = st["hist"]
+        wstate = w.state if saved is None else saved["walls"]
         arrays = {"grains": {"ids": st["ids"], "G": st["G"], "C": st["C"], "F": st["F"]},
                   "walls": {"gx": w.gx, "side": w.side, "ids": w.ids, "start": w.start,
-                            "state": w.state},
+                            "state": wstate},
                   "history": {"i": hi, "j": hj, "s": hs}}
-        attrs = {"scene": self.scene.to_toml(), "step": e.step, "rebuilds": e.rebuilds,
-                 "dt": e.dt, "damping": float(e.prm[K.P_VISC]), "length": self.length,
+        if meta is None:
+            meta = self._meta()
+        attrs = {"scene": self.scene.to_toml(),
+                 "step": e.step if saved is None else saved["step"],
+                 "rebuilds": e.rebuilds if saved is None else saved["rebuilds"],
+                 "dt": e.dt, "damping": meta["damping"], "length": self.length,
                  "rmax": self.rmax, "y_origin": self.y0, "wall_radius": w.radius,
-                 "stage_index": self.stage_index, "progress": json.dumps(self.prog),
+                 "stage_index": meta["stage_index"], "progress": meta["progress"],
                  "audit_origin": json.dumps(list(self.audit_origin)),
-                 "stage_rows": json.dumps(self.stage_rows),
-                 "rows": self.run_file.n_rows, "ranks": self.world.size}
+                 "stage_rows": meta["stage_rows"], "rows": meta["rows"],
+                 "ranks": self.world.size}
         write_checkpoint(os.path.join(self.out_dir, "checkpoint.h5"), arrays, attrs)
+
+    def _meta(self):
+        return {"damping": float(self.engine.prm[K.P_VISC]), "stage_index": self.stage_index,
+                "progress": json.dumps(self.prog), "stage_rows": json.dumps(self.stage_rows),
+                "rows": self.run_file.n_rows if self.run_file is not None else 0}
+
+    def _keep_good(self):
+        """At an output that passed the checks: keep a copy of this state (per rank,
+        no communication) to checkpoint if a later check fails."""
+        self._good = (self.engine.saved_state(), self._meta())
+
+    def _fail(self, msg):
+        """Stop the run: log, write the last good state as the checkpoint, raise."""
+        self.log("error: " + msg)
+        good = getattr(self, "_good", None)
+        if good is not None:
+            self.checkpoint(good)
+            msg += f"; checkpoint.h5 holds the last good state (step {good[0]['step']})"
+        raise SimulationError(msg)
 
     # ---- running -------------------------------------------------------------------
     def _show(self, stage, t0, steps0, row=None):
@@ -377,10 +409,8 @@ class Simulation:
         n_now = int(self.world.int_sum(np.array([g.n_own]))[0])
         if n_now != self.n_grains:
             # cannot happen by design (migration hands every grain over); checked anyway
-            msg = (f"step {e.step}: {self.n_grains - n_now} grain(s) lost between ranks "
-                   f"({n_now} owned, {self.n_grains} in the run)")
-            self.log("error: " + msg)
-            raise SimulationError(msg)
+            self._fail(f"step {e.step}: {self.n_grains - n_now} grain(s) lost between "
+                       f"ranks ({n_now} owned, {self.n_grains} in the run)")
         idx, kind = insane_grains(g.G, g.n_own, st[0, K.WY], st[1, K.WY])
         bad = self.world.gather((g.ids[idx], kind))
         msg = None
@@ -395,11 +425,9 @@ class Simulation:
                 else:
                     msg = (f"step {e.step}: grain(s) {sorted(ids.tolist())[:10]} left the "
                            "space between the walls (squeezed through a wall)")
-                msg += "; the last checkpoint holds the last good state"
         msg = self.world.bcast(msg)
         if msg:
-            self.log("error: " + msg)
-            raise SimulationError(msg)
+            self._fail(msg)
 
     def _after_chunk(self, stage, t0, steps0):
         e = self.engine
@@ -414,12 +442,26 @@ class Simulation:
             self.snapshot()
         if out.checkpoint_every and e.step % out.checkpoint_every == 0:
             self.checkpoint()
+        if e.step % out.series_every == 0:
+            self._keep_good()
         self._show(stage, t0, steps0, row)
 
     def run(self, until_step=None):
         """Run the remaining stages (or stop at ``until_step``, for tests of restarts)."""
         self._install_sigterm()
         t0, steps0 = time.monotonic(), self.engine.step
+        if getattr(self, "_good", None) is None:
+            self._keep_good()      # the initial (or restarted) state
+        try:
+            return self._run(until_step, t0, steps0)
+        except SimulationError as err:
+            # a stop raised by the engine (a grain outrunning the lists, a lost history):
+            # every rank raises it together; leave the last good state behind
+            if "holds the last good state" in str(err):
+                raise
+            self._fail(str(err))
+
+    def _run(self, until_step, t0, steps0):
         try:
             while self.stage_index < len(self.scene.stages):
                 spec = self.scene.stages[self.stage_index]

@@ -33,13 +33,27 @@ def _sim(tmp_path, overrides=()):
 
 
 def test_non_finite_state_stops_with_step_and_grain(tmp_path):
+    """A NaN appearing mid-run stops it at the next output, naming the step and the
+    grain, and checkpoint.h5 then holds the last good state (the previous output, with
+    no periodic checkpoint asked for), from which the run restarts."""
+    from mpigran.io import read_checkpoint
     sim = _sim(tmp_path)
+    assert sim.run(until_step=sim.engine.step + 300) is False
     g = sim.engine.grains
+    good_step = sim.engine.step
     g.G[3, K.VX] = np.nan
     gid = int(g.ids[3])
-    with pytest.raises(SimulationError, match=rf"non-finite .*{gid}"):
+    with pytest.raises(SimulationError, match=rf"non-finite .*{gid}.*last good state "
+                                              rf"\(step {good_step}\)"):
         sim.run()
     sim.close()
+    arrays, attrs = read_checkpoint(tmp_path / "checkpoint.h5")
+    assert attrs["step"] == good_step
+    assert np.all(np.isfinite(arrays["grains"]["G"]))
+    again = Simulation(None, None, world=self_world(), progress=False,
+                       restart=str(tmp_path / "checkpoint.h5"))
+    assert again.run()
+    again.close()
 
 
 def test_grain_outside_the_walls_is_reported_not_lost(tmp_path):
