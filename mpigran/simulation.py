@@ -239,7 +239,6 @@ class Simulation:
         an unstable integration (dt too large for the stiffest mode, or a stiff mode the
         stability estimate did not foresee) grows without bound and is caught here at
         the first output, with the numbers, before it produces garbage or a NaN."""
-        from .engine import SimulationError
         ke0, el0 = self.audit_origin
         now = row["energy_kinetic"] + row["energy_elastic"]
         work = row["work_walls"]
@@ -399,10 +398,9 @@ class Simulation:
         return max(int(n), 0)
 
     def check(self):
-        """Stop at once, naming the step and the grains, if any grain has a non-finite
-        state or has left the space between the walls; the last checkpoint on disk is the
-        last good state."""
-        from .engine import SimulationError
+        """Stop at once, naming the step and the grains, if a grain was lost, has a
+        non-finite state or has left the space between the walls (``_fail`` leaves the
+        last good state in checkpoint.h5)."""
         from .kernels.measure import insane_grains
         e = self.engine
         g, st = e.grains, e.walls.state

@@ -14,7 +14,7 @@ from numba import njit
 
 from .contact import seam
 
-from .layout import X, R, XREF, YREF, WYREF, WOFFREF, P_L, P_CELL, P_Y0
+from .layout import X, R, XREF, YREF, WYREF, WOFFREF, P_L, P_Y0
 
 KEY_SHIFT = np.int64(1) << np.int64(31)
 _CY_OFFSET = 1 << 20
