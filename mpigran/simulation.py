@@ -345,6 +345,9 @@ class Simulation:
                   "history": {"i": hi, "j": hj, "s": hs}}
         if meta is None:
             meta = self._meta()
+        elif not isinstance(meta["stage_rows"], str):
+            rows, n = meta["stage_rows"]
+            meta = {**meta, "stage_rows": json.dumps(rows[:n])}
         attrs = {"scene": self.scene.to_toml(),
                  "step": e.step if saved is None else saved["step"],
                  "rebuilds": e.rebuilds if saved is None else saved["rebuilds"],
@@ -356,15 +359,19 @@ class Simulation:
                  "ranks": self.world.size}
         write_checkpoint(os.path.join(self.out_dir, "checkpoint.h5"), arrays, attrs)
 
-    def _meta(self):
+    def _meta(self, lazy=False):
+        """The run's progress for a checkpoint. ``lazy``: keep the stage's rows as (list,
+        length) — the list only grows within a stage — instead of serialising them at
+        every output, which would cost O(outputs^2) over a long stage."""
+        rows = (self.stage_rows, len(self.stage_rows)) if lazy else json.dumps(self.stage_rows)
         return {"damping": float(self.engine.prm[K.P_VISC]), "stage_index": self.stage_index,
-                "progress": json.dumps(self.prog), "stage_rows": json.dumps(self.stage_rows),
+                "progress": json.dumps(self.prog), "stage_rows": rows,
                 "rows": self.run_file.n_rows if self.run_file is not None else 0}
 
     def _keep_good(self):
         """At an output that passed the checks: keep a copy of this state (per rank,
         no communication) to checkpoint if a later check fails."""
-        self._good = (self.engine.saved_state(), self._meta())
+        self._good = (self.engine.saved_state(), self._meta(lazy=True))
 
     def _fail(self, msg):
         """Stop the run: log, write the last good state as the checkpoint, raise."""
