@@ -196,3 +196,27 @@ def test_a_vanished_grain_stops_the_run(tmp_path):
     with pytest.raises(SimulationError, match=r"1 grain\(s\) lost"):
         sim.run()
     sim.close()
+
+
+def test_sigterm_checkpoints_and_exits_143(tmp_path):
+    """SIGTERM: the run writes its checkpoint, says how to continue, and exits 143 (not
+    0: a batch system or a sweep must know the run did not finish)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    scene = tmp_path / "s.toml"
+    scene.write_text(SCENE.replace("steps = 500", "steps = 2000000"))
+    p = subprocess.Popen([sys.executable, "-m", "mpigran", "run", str(scene), "--out",
+                          str(tmp_path / "run"), "--quiet"], stderr=subprocess.PIPE,
+                         text=True)
+    log = tmp_path / "run" / "log.txt"
+    t0 = time.monotonic()
+    while not (log.exists() and "shear_cvbc starts" in log.read_text()):
+        assert time.monotonic() - t0 < 120 and p.poll() is None
+        time.sleep(0.2)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 143, err
+    assert "continue with mpigran run --restart" in err
+    assert (tmp_path / "run" / "checkpoint.h5").exists()

@@ -87,7 +87,8 @@ def _run_one(point, root, in_process):
             rc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=err).returncode
         if rc == 0 and how == "continued" and not finished(out, point.done):
             rc = -1
-        if rc != 0 and how == "continued":
+        # 143: stopped by SIGTERM after its checkpoint — keep it for the next sweep
+        if rc not in (0, 143) and how == "continued":
             # a checkpoint of another scene or a damaged one: start the point afresh
             for f in ("checkpoint.h5", "run.h5"):
                 try:
