@@ -29,6 +29,29 @@ steps = {steps}
     return parse_scene(text, ".")
 
 
+def compacted_layer(name, nu, *, n_side=12, seed=2, contact="", grains="", compact="",
+                    stages="", series_every=100):
+    """A square box of n_side^2 generated grains at solid fraction nu: a compaction
+    (with the keys in ``compact``), then the given stages."""
+    return parse_scene(f"""
+name = "{name}"
+[grains]
+n_side = {n_side}
+seed = {seed}
+{grains}
+[contact]
+{contact}
+[box]
+solid_fraction = {nu}
+[output]
+series_every = {series_every}
+[[stages]]
+type = "compact"
+{compact}
+{stages}
+""", ".")
+
+
 def write_scene(path, scene):
     path.write_text(scene.to_toml())
     return path

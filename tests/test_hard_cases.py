@@ -9,8 +9,9 @@ import pytest
 
 from mpigran.domain import self_world
 from mpigran.io import open_run
-from mpigran.scene import parse_scene
 from mpigran.simulation import Simulation
+
+from scenes import compacted_layer
 
 
 def scene(extra_grains="", contact="mu = 0.5", nu=0.84, stages=None, n_side=10, seed=4,
@@ -21,23 +22,8 @@ type = "shear_cvbc"
 velocity = 0.02
 steps = 3000
 """
-    return parse_scene(f"""
-name = "hard"
-[grains]
-n_side = {n_side}
-seed = {seed}
-{extra_grains}
-[contact]
-{contact}
-[box]
-solid_fraction = {nu}
-[output]
-series_every = 100
-[[stages]]
-type = "compact"
-speed = {speed}
-{stages}
-""", ".")
+    return compacted_layer("hard", nu, n_side=n_side, seed=seed, contact=contact,
+                           grains=extra_grains, compact=f"speed = {speed}", stages=stages)
 
 
 def run_to_end(sc, tmp_path):

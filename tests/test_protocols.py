@@ -10,28 +10,14 @@ import pytest
 from mpigran.domain import self_world
 from mpigran.io import open_run
 from mpigran.kernels import layout as K
-from mpigran.scene import parse_scene
 from mpigran.simulation import Simulation
+
+from scenes import compacted_layer
 
 
 def static_scene(nu, mu, extra_stages="", n_side=12):
-    return parse_scene(f"""
-name = "static"
-[grains]
-n_side = {n_side}
-seed = 2
-[contact]
-mu = {mu}
-[box]
-solid_fraction = {nu}
-[output]
-series_every = 100
-[[stages]]
-type = "compact"
-[[stages]]
-type = "relax"
-{extra_stages}
-""", ".")
+    return compacted_layer("static", nu, n_side=n_side, contact=f"mu = {mu}",
+                           stages='[[stages]]\ntype = "relax"\n' + extra_stages)
 
 
 def run(scene, out, until_step=None, world=None):
