@@ -8,6 +8,7 @@ import argparse
 import json
 import os
 import sys
+import time
 import traceback
 
 from .scene import SceneError
@@ -171,4 +172,9 @@ def _abort_others(code):
         from .domain import world
         w = world()
         if w.size > 1:
+            # let the launcher forward this rank's message before the abort tears the
+            # job down (without the pause the traceback was sometimes lost)
+            sys.stderr.flush()
+            sys.stdout.flush()
+            time.sleep(0.5)
             w.abort(code)
