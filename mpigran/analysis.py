@@ -219,8 +219,16 @@ def _group_mean(nu, y, decimals=6):
 
 # ---------------------------------------------------------------------------- fits
 
+class _Fit:
+    params: tuple = ()
+
+    def values(self):
+        """The fitted parameters by name."""
+        return {p: getattr(self, p) for p in self.params}
+
+
 @dataclass
-class PowerLawFit:
+class PowerLawFit(_Fit):
     """Z = A (nu - nu_c)^alpha above nu_c, 0 below (the paper's form)."""
 
     nu_c: float
@@ -240,12 +248,9 @@ class PowerLawFit:
         x = np.clip(np.asarray(nu, float) - self.nu_c, 0.0, None)
         return self.A * x ** self.alpha
 
-    def values(self):
-        return {p: getattr(self, p) for p in self.params}
-
 
 @dataclass
-class JumpFit:
+class JumpFit(_Fit):
     """Z = Z_c + A (nu - nu_c)^alpha above nu_c, 0 below (the jamming form, SPEC §7).
 
     The data only bracket nu_c between two sampled solid fractions: ``bracket`` gives the
@@ -271,9 +276,6 @@ class JumpFit:
         nu = np.asarray(nu, float)
         x = np.clip(nu - self.nu_c, 0.0, None)
         return np.where(nu >= self.nu_c, self.Z_c + self.A * x ** self.alpha, 0.0)
-
-    def values(self):
-        return {p: getattr(self, p) for p in self.params}
 
 
 _ALPHA_COARSE = np.concatenate([np.linspace(0.02, 1.0, 25), np.linspace(1.1, 3.0, 12)])
