@@ -148,7 +148,7 @@ def main():
         ["t_col/dt", "dt", "e_n error", "audit resid./work", "<sigma> (bias)",
          "<N> (bias)", "<Z> (bias)", "CFBC <nu> (bias)", "s per unit time", "M/s"],
         [[f"{r['div']:g}", f"{r['dt']:.4f}", f"{r['en'] * 100:+.2f}%",
-          f"{r['audit'] * 100:.2f}%",
+          f"{r['audit'] * 100:.2g}%",
           f"{r['sigma']:.3e} ± {r['sigma_sem']:.1e} ({r['err_sigma'] * 100:.1f}%)",
           f"{r['N']:.3e} ± {r['N_sem']:.1e} ({r['err_N'] * 100:.1f}%)",
           f"{r['Z']:.3f} ± {r['Z_sem']:.3f} ({r['err_Z'] * 100:.1f}%)",

@@ -32,11 +32,27 @@ def _tangential(s, vt, fn, ks, mu_over_ks, dt):
     """Advance the shear displacement by vt dt and truncate it at the Coulomb limit
     |k_s s| <= mu |F_n| (clamping s is what makes sliding dissipate). Returns (new s,
     tangential force, energy lost to slip this step). Branch-free: whether a contact
-    sticks or slips is unpredictable from one pair to the next."""
-    s = s + vt * dt
+    sticks or slips is unpredictable from one pair to the next.
+
+    The slip loss is the work of the tangential force against the slip, with the force
+    averaged over the step (trapezoid: k_s (s_old + s_new)/2 times the slip s_trial -
+    s_new). That is how velocity Verlet moves energy between the grains and the spring:
+    the kinetic energy changes by the step-averaged force times the displacement, so this
+    quadrature closes the balance to second order in dt, where the spring energy dropped
+    at truncation, k_s (s_trial^2 - s_new^2)/2, leaves a first-order residual."""
+    st = s + vt * dt
     smax = mu_over_ks * abs(fn)
-    sc = min(max(s, -smax), smax)
-    return sc, -ks * sc, 0.5 * ks * (s * s - sc * sc)
+    sc = min(max(st, -smax), smax)
+    return sc, -ks * sc, 0.5 * ks * (st - sc) * (s + sc)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _opening_loss(s, vt, ks, dt):
+    """Energy lost when a contact with shear displacement s opens during a step: its
+    spring energy less the work its force, averaged over the step (k_s s / 2 at the
+    start, 0 at the end), did on the last relative displacement vt dt. The same
+    trapezoid as the slip loss in ``_tangential``."""
+    return 0.5 * ks * s * (s + vt * dt)
 
 
 @njit(cache=True, error_model="numpy")
@@ -72,7 +88,10 @@ def pair_forces_frictional(G, F, pa, pb, S, prm, dth, A):
             s = S[k]
             if s != 0.0:
                 if A is not None:
-                    A[a, FOPEN] += 0.5 * ks * s * s
+                    inv = 1.0 / np.sqrt(d2)
+                    vt = ((G[a, VY] - G[b, VY]) * dx - (G[a, VX] - G[b, VX]) * dy) * inv \
+                        - (G[a, R] * G[a, W] + G[b, R] * G[b, W])
+                    A[a, FOPEN] += _opening_loss(s, vt, ks, dth)
                 S[k] = 0.0
             continue
         d = np.sqrt(d2)
@@ -198,7 +217,10 @@ def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs, dth, A
             s = WS[k]
             if s != 0.0:
                 if A is not None:
-                    A[i, FOPEN] += 0.5 * ks * s * s
+                    inv = 1.0 / np.sqrt(d2)
+                    vt = ((G[i, VY] - Wst[side, WVY]) * dx - (G[i, VX] - Wst[side, WVX]) * dy) \
+                        * inv - G[i, R] * G[i, W]
+                    A[i, FOPEN] += _opening_loss(s, vt, ks, dth)
                 WS[k] = 0.0
             continue
         d = np.sqrt(d2)
@@ -210,7 +232,14 @@ def wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs, dth, A
         meff = 1.0 / G[i, IM]
         fn = max(kn * (rs - d) - gam * meff * vn, fmin)
         if A is not None:
-            A[i, FDAMP] += gam * meff * vn * vn * dt
+            # the dashpot's work on the relative motion, as for pairs: its force goes to
+            # FDX, FDY (the closing kick books -F_d . v_i dt) and its work on the wall's
+            # motion, F_d . v_wall dt, is booked here (the wall's velocity is that of the
+            # whole step under CVBC and to first order under CFBC)
+            fd = gam * meff * vn
+            A[i, FDX] -= fd * nx
+            A[i, FDY] -= fd * ny
+            A[i, FDAMP] -= fd * (nx * Wst[side, WVX] + ny * Wst[side, WVY]) * dt
         ft = 0.0
         if frictional:
             vt = dvy * nx - dvx * ny - G[i, R] * G[i, W]

@@ -17,7 +17,8 @@ NG = 8
 # dashpot loss (booked at the closing half kick as the work of the dashpot force over
 # the step, -F_d . v dt with the step's closing velocity: this discrete work is what
 # velocity Verlet dissipates, to second order), slip loss and the spring energy dropped
-# by contacts that opened. They travel with the grain; keeping them in F spares the
+# by contacts that opened (both with the tangential force averaged over the step:
+# ``contact._tangential``). They travel with the grain; keeping them in F spares the
 # integrator a write to C every step.
 FX, FY, TQ, FDX, FDY, A_DAMP, A_FRIC, A_OPEN = range(8)
 NF = 8
