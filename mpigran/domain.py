@@ -308,9 +308,12 @@ class StripDomain:
                 self.forward(e)
                 t2 = clock()
                 tm["halo"] += t2 - t1
+            # after a fused close_step the owned rows are cleared (not after a rebuild,
+            # which brings migrated grains' rows)
+            clear_from = 0 if (k == 0 or need) else g.n_own
             local_forces(g.G, e.F, g.n_tot, e.pa, e.pb, e.S, e.wi, e.wk, e.WS, w.gx,
                          w.side, w.state, e.prm, e.frictional, e.accs, e.prm[K.P_DT],
-                         e.audit_rows)
+                         e.audit_rows, clear_from)
             t3 = clock()
             self.reduce_wall_forces(w.state, e.accs)
             t4 = clock()

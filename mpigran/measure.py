@@ -79,7 +79,8 @@ def walls_row(engine):
 def series_row(engine, world, stage_index, strain_origin, audit_origin, area):
     """One row of /series. ``strain_origin``: top-wall x displacement at the start of the
     stage; ``audit_origin``: (kinetic, elastic) energy at the start of the run, against
-    which the audit balance is drawn."""
+    which the audit balance is drawn, and optionally the residual of the moment from
+    which it is drawn (``Simulation._start_audit``)."""
     w = engine.walls
     h = w.h
     (ke, el, ld, lf, lv, lo), cts = energies(engine, world)
@@ -89,14 +90,16 @@ def series_row(engine, world, stage_index, strain_origin, audit_origin, area):
            "strain": (w.state[1, K.WOFF] - strain_origin) / h, "h": h,
            "nu": area / (engine.L * h), "Z": Z, "Z_nr": znr}
     row.update(walls_row(engine))
-    ke0, el0 = audit_origin
+    ke0, el0 = audit_origin[:2]
+    r0 = audit_origin[2] if len(audit_origin) > 2 else 0.0
     if not engine.audit:
-        # ``[output] energy_audit = false``: the contact losses were not accumulated
+        # a stage run without the audit (``[output] energy_audit``): the contact losses
+        # were not accumulated
         ld = lf = lo = math.nan
     row.update({"kinetic_energy": ke, "work_walls": work, "energy_kinetic": ke,
                 "energy_elastic": el, "loss_damping": ld, "loss_friction": lf,
                 "loss_viscous": lv, "loss_opening": lo,
-                "audit_residual": work - (ke - ke0) - (el - el0) - ld - lf - lv - lo})
+                "audit_residual": work - (ke - ke0) - (el - el0) - ld - lf - lv - lo - r0})
     return row
 
 

@@ -134,7 +134,9 @@ class Output:
     snapshot_every: int = 0
     contacts: bool = False
     checkpoint_every: int = 0
-    energy_audit: bool = True
+    # true: every stage; "shear": the shear stages only (static stages run force loops
+    # compiled without it); false: none
+    energy_audit: bool | str = "shear"
 
 
 @dataclass(frozen=True)
@@ -435,6 +437,20 @@ def _choice(*options: str) -> Check:
     return check
 
 
+def _audit_choice(key: str, v: Any) -> bool | str:
+    if isinstance(v, bool) or v == "shear":
+        return v
+    raise SceneError(f"{key}: must be true, false or \"shear\", got {_show(v)}")
+
+
+def audited(energy_audit: bool | str, stage_type: str) -> bool:
+    """Whether a stage of this type runs with the energy audit (``[output]
+    energy_audit``)."""
+    if energy_audit == "shear":
+        return stage_type.startswith("shear")
+    return bool(energy_audit)
+
+
 def _dt(key: str, v: Any) -> str | float:
     if v == "auto" and isinstance(v, str):
         return v
@@ -502,7 +518,7 @@ _OUTPUT = (
     ("snapshot_every", _NONNEG_INT, 0),
     ("contacts", _bool, False),
     ("checkpoint_every", _NONNEG_INT, 0),
-    ("energy_audit", _bool, True),
+    ("energy_audit", _audit_choice, "shear"),
 )
 _TABLES = {
     "grains": _GRAINS, "contact": _CONTACT, "box": _BOX, "walls": _WALLS,

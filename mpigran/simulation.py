@@ -19,7 +19,7 @@ from .io import InputError, RunFile, write_checkpoint, read_checkpoint
 from .kernels import layout as K
 from .measure import series_row, grain_area
 from .protocols import make_stage
-from .scene import parse_scene, SceneError
+from .scene import parse_scene, SceneError, audited
 from .system import build_system
 from .walls import Walls
 
@@ -67,14 +67,23 @@ class Simulation:
         dom = StripDomain(self.world, length, rmax, skin)
         return dom.select_owned(grains), dom
 
+    def _stage_audited(self, index):
+        """Whether stage ``index`` runs with the energy audit (``[output] energy_audit``;
+        by default the shear stages only: a static stage skips it)."""
+        stages = self.scene.stages
+        if not stages:
+            return bool(self.scene.output.energy_audit)
+        return audited(self.scene.output.energy_audit,
+                       stages[min(index, len(stages) - 1)].type)
+
     def _make_engine(self, grains, walls, length, rmax, y0, dt, history=None,
-                     from_refs=False, prime=True):
+                     from_refs=False, prime=True, stage_index=0):
         c = self.scene.contact
         grains, dom = self._domain(grains, length, rmax, self.scene.run.skin)
         return Engine(grains, walls, length, c.kn, c.ks, c.gamma, c.mu, dt,
                       self.scene.run.skin, c.clamp_attraction, history=history,
                       domain=dom, rmax=rmax, y_origin=y0, from_refs=from_refs,
-                      prime=prime, audit=self.scene.output.energy_audit)
+                      prime=prime, audit=self._stage_audited(stage_index))
 
     def _check_out_dir(self):
         """Before any work: the output directory must be creatable and writable, with
@@ -185,7 +194,8 @@ class Simulation:
         F_by_id = g["F"]
         self.engine = self._make_engine(grains, walls, self.length, self.rmax, self.y0,
                                         float(attrs["dt"]), history=history,
-                                        from_refs=True, prime=False)
+                                        from_refs=True, prime=False,
+                                        stage_index=int(attrs["stage_index"]))
         e = self.engine
         # forces of the checkpointed (synchronised) state, placed by id
         pos = np.searchsorted(g["ids"], e.grains.ids[:e.grains.n_own])
@@ -217,6 +227,19 @@ class Simulation:
             if msg.startswith("warning"):
                 print(msg, file=sys.stderr)
 
+    def _start_audit(self, index):
+        """Switch the audit for a stage that starts. An audited stage after one that was
+        not draws its balance from here: the residual of this moment (the losses the
+        unaudited stage did not book) becomes the origin, kept in the checkpoint."""
+        on = self._stage_audited(index)
+        e = self.engine
+        e.audit = on
+        if on and index > 0 and not self._stage_audited(index - 1):
+            ke0, el0 = self.audit_origin[:2]
+            so = float(e.walls.state[1, K.WOFF])
+            raw = series_row(e, self.world, index, so, (ke0, el0), self.area)
+            self.audit_origin = (ke0, el0, float(raw["audit_residual"]))
+
     def measure_row(self):
         e = self.engine
         so = self.prog.get("strain_origin", float(e.walls.state[1, K.WOFF]))
@@ -239,13 +262,16 @@ class Simulation:
         an unstable integration (dt too large for the stiffest mode, or a stiff mode the
         stability estimate did not foresee) grows without bound and is caught here at
         the first output, with the numbers, before it produces garbage or a NaN."""
-        ke0, el0 = self.audit_origin
+        ke0, el0 = self.audit_origin[:2]
         now = row["energy_kinetic"] + row["energy_elastic"]
         work = row["work_walls"]
         losses = 0.0
         if self.engine.audit:
+            # the losses booked, and those of unaudited stages before (the origin of the
+            # balance, ``_start_audit``)
             losses = sum(row[k] for k in ("loss_damping", "loss_friction", "loss_viscous",
                                           "loss_opening"))
+            losses += self.audit_origin[2] if len(self.audit_origin) > 2 else 0.0
         created = now - (ke0 + el0 + work - losses)
         scale = ke0 + el0 + abs(work) + losses
         n = max(1, getattr(self, "n_grains", 1))
@@ -475,10 +501,12 @@ class Simulation:
                     self.prog = {"started": True, "steps": 0}
                     self.stage_rows = []
                     stage.start(self, self.prog)
+                    self._start_audit(self.stage_index)
                     self.log(f"stage {stage.index} {spec.type} starts at step "
                              f"{self.engine.step}")
                 else:
                     stage.resume(self, self.prog)
+                    self.engine.audit = self._stage_audited(self.stage_index)
                 while not stage.finished(self, self.prog):
                     n = self._next_chunk(stage)
                     if until_step is not None:

@@ -83,7 +83,8 @@ def test_contact_law_extremes(tmp_path, contact):
     heats until a unit-mass grain of radius 0.1 is driven through the cusp between two
     wall grains — which the run detects and reports (test_reliability.py)."""
     speed = 0.05 if "gamma = 0.0" in contact else 0.2
-    run, _ = run_to_end(scene(contact=contact, speed=speed), tmp_path)
+    run, _ = run_to_end(scene(contact=contact, speed=speed).with_overrides(
+        ["output.energy_audit=true"]), tmp_path)
     s = run.series
     if contact.startswith("gamma = 0.0\nmu = 0.0"):
         # elastic and frictionless: the walls' work is all the energy there is

@@ -39,4 +39,4 @@ def test_three_and_four_ranks_equal_one(tmp_path, shear):
         for k in a.final:
             assert np.array_equal(a.final[k], b.final[k]), (n, k)
         for k in a.series:
-            assert np.array_equal(a.series[k], b.series[k]), (n, k)
+            assert np.array_equal(a.series[k], b.series[k], equal_nan=True), (n, k)

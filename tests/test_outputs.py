@@ -70,23 +70,40 @@ def test_export_xyz_and_dump(tmp_path):
 AUDIT_SERIES = ("loss_damping", "loss_friction", "loss_opening", "audit_residual")
 
 
+def _audit_scene(value):
+    return SCENE.replace("contacts = true", f"contacts = true\nenergy_audit = {value}")
+
+
 def test_energy_audit_off_changes_no_trajectory(tmp_path):
     """``[output] energy_audit = false`` compiles force loops without the audit (the
-    speed of ``mpigran bench``'s like-for-like comparison with LAMMPS): every state and
-    every other series stay bitwise those of the audited run, the contact losses it did
-    not accumulate are NaN, and the audited run's balance closes."""
-    on = mpigran.run(SCENE, tmp_path / "on")
-    off = mpigran.run(SCENE.replace("contacts = true", "contacts = true\nenergy_audit = false"),
-                      tmp_path / "off")
+    speed of ``mpigran bench``'s like-for-like comparison with LAMMPS), ``"shear"`` (the
+    default) does so in the static stages only: every state and every other series stay
+    bitwise those of the run audited throughout, the contact losses not accumulated are
+    NaN, and the balance of the audited stages closes."""
+    on = mpigran.run(_audit_scene("true"), tmp_path / "on")
+    off = mpigran.run(_audit_scene("false"), tmp_path / "off")
+    shear = mpigran.run(SCENE, tmp_path / "shear")
+    assert mpigran.parse_scene(SCENE, ".").output.energy_audit == "shear"
+    compact = on.series["stage"] == 0
     for k in on.final:
         assert np.array_equal(on.final[k], off.final[k]), k
+        assert np.array_equal(on.final[k], shear.final[k]), k
     for k in SERIES:
         if k in AUDIT_SERIES:
             assert np.all(np.isnan(off.series[k])), k
+            assert np.all(np.isnan(shear.series[k][compact])), k
+            assert np.all(np.isfinite(shear.series[k][~compact])), k
         else:
             assert np.array_equal(on.series[k], off.series[k], equal_nan=True), k
-    # the audited run: residual small against the work of the walls and the losses
+            assert np.array_equal(on.series[k], shear.series[k], equal_nan=True), k
+    # audited throughout: the residual is small against the work of the walls and the
+    # losses; audited in the shear stage only, its balance is drawn from the stage's
+    # start and closes as well as the fully audited one's over the same steps
     s = on.series
     scale = np.abs(s["work_walls"]) + s["loss_damping"] + s["loss_friction"]
     assert np.all(np.isfinite(s["audit_residual"]))
     assert abs(s["audit_residual"][-1]) < 0.1 * scale[-1]
+    first = np.flatnonzero(~compact)[0]
+    full = s["audit_residual"][-1] - s["audit_residual"][first - 1]
+    part = shear.series["audit_residual"][-1]
+    assert abs(part - full) < 1e-9 * scale[-1], (part, full)

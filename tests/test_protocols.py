@@ -111,7 +111,7 @@ def _equal_runs(a, b):
     for k in ra.final:
         assert np.array_equal(ra.final[k], rb.final[k]), k
     for k in ra.series:
-        assert np.array_equal(ra.series[k], rb.series[k]), k
+        assert np.array_equal(ra.series[k], rb.series[k], equal_nan=True), k
 
 
 RAMP_N = 1e-6

@@ -267,6 +267,7 @@ BAD = [
     (["output.series_every=0"], "output.series_every: must be a positive integer"),
     (["output.snapshot_every=-1"], "output.snapshot_every: must be a non-negative integer"),
     (["output.contacts=yes"], "output.contacts: must be true or false"),
+    (["output.energy_audit=sometimes"], "output.energy_audit: must be true, false or \"shear\""),
     (["output.checkpoint_every=1.5"], "output.checkpoint_every: must be a non-negative integer"),
     # name and top level
     (["name=bad name"], "name: must be a non-empty string"),

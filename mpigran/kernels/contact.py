@@ -56,9 +56,9 @@ def _opening_loss(s, vt, ks, dt):
 
 
 @njit(cache=True, error_model="numpy")
-def clear_forces(F, n):
-    """Clear the per-step accumulators (not the cumulative audit)."""
-    for i in range(n):
+def clear_forces(F, lo, n):
+    """Clear the per-step accumulators (not the cumulative audit) of rows [lo, n)."""
+    for i in range(lo, n):
         for c in range(N_STEP_ACC):
             F[i, c] = 0.0
 

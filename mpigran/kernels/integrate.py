@@ -11,7 +11,7 @@ from numba import njit
 from .layout import (X, Y, VX, VY, W, R, IM, II, FX, FY, TQ, FDX, FDY, A_DAMP, M, XREF,
                      YREF, A_VISC, P_DT, P_L, P_VISC,
                      WY, WVX, WVY, WOFF, WMASS, WMODE, WNSTRESS, WFX, WFY, WYREF, WOFFREF,
-                     WWORK, FREE_X, CFBC)
+                     WWORK, FREE_X, CFBC, N_STEP_ACC)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -45,7 +45,10 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick):
     forces over the step, -F . v dt with the closing velocity v^(n+1): the forces see the
     half-step velocity, and F(v^(n+1/2)) . v^(n+1) dt is what velocity Verlet really
     dissipates, to second order in dt (|F| |v| dt with the half-step velocity squared
-    would book a first-order surplus of its own, ~2.5% of a pair's loss at t_col/50)."""
+    would book a first-order surplus of its own, ~2.5% of a pair's loss at t_col/50).
+
+    A fused pass leaves the owned rows' per-step accumulators cleared for the next force
+    evaluation (the totals are spent by then): one pass over F less per step."""
     h = 0.5 * prm[P_DT]
     dt = prm[P_DT]
     L = prm[P_L]
@@ -100,6 +103,8 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick):
                 dmax = d2
             if frictional:
                 w = w + h * tq * ii
+            for col in range(N_STEP_ACC):
+                F[i, col] = 0.0
         G[i, VX] = vx
         G[i, VY] = vy
         if frictional:

@@ -15,11 +15,13 @@ DONE, REBUILD = 0, 1
 
 @njit(cache=True)
 def local_forces(G, F, n_tot, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs,
-                 dth, A):
+                 dth, A, clear_from=0):
     """Pair and wall-contact forces of this rank; leaves the wall totals of this rank in
     the fixed-point accumulators ``accs``. ``dth``: how far the shear histories advance
-    (dt, or 0); ``A``: ``F`` to accumulate the energy audit, or None (compiled without)."""
-    clear_forces(F, n_tot)
+    (dt, or 0); ``A``: ``F`` to accumulate the energy audit, or None (compiled without).
+    ``clear_from``: the first row whose accumulators need clearing (n_own after a fused
+    ``close_step``, which leaves the owned rows cleared; 0 otherwise)."""
+    clear_forces(F, clear_from, n_tot)
     if frictional:
         pair_forces_frictional(G, F, pa, pb, S, prm, dth, A)
     else:
@@ -53,9 +55,11 @@ def advance(G, F, C, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictio
         dw = walls_open(Wst, prm)
         if d > lim2 or dw > lim2:
             return 0, REBUILD
+    clear_from = 0
     while True:
         local_forces(G, F, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictional,
-                     accs, prm[P_DT], A)
+                     accs, prm[P_DT], A, clear_from)
+        clear_from = n_own
         set_wall_forces(Wst, accs)
         done += 1
         if done == nsteps:

@@ -39,5 +39,5 @@ def test_two_ranks_equal_one(tmp_path_factory, shear):
         for k in a.final:
             assert np.array_equal(a.final[k], b.final[k]), k
         for k in a.series:
-            assert np.array_equal(a.series[k], b.series[k]), k
+            assert np.array_equal(a.series[k], b.series[k], equal_nan=True), k
     w.barrier()

@@ -537,7 +537,7 @@ def test_two_narrow_strips_scene_equals_serial(tmp_path_factory):
         a, b = open_run(os.path.join(base, "ser")), open_run(os.path.join(base, "par"))
         bad = [k for k in a.final if a.final[k].shape != b.final[k].shape
                or not np.array_equal(a.final[k], b.final[k])]
-        bad += [f"series.{k}" for k in a.series if not np.array_equal(a.series[k], b.series[k])]
+        bad += [f"series.{k}" for k in a.series if not np.array_equal(a.series[k], b.series[k], equal_nan=True)]
         verdict = (not bad, f"2 ranks differ from 1 in {bad}")
     ok, msg = w.bcast(verdict)
     assert ok, msg
