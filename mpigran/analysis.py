@@ -686,12 +686,15 @@ def plot_speed_vs_error(rows, path):
     for key, label in (("err_en", "|e_n error| (binary collision)"),
                        ("err_audit", "audit residual / work (CVBC)"),
                        ("err_sigma", "|bias of <sigma>| / <sigma>"),
-                       ("err_Z", "|bias of <Z>| / <Z>")):
+                       ("err_Z", "|bias of <Z>| / <Z>"),
+                       ("err_nu", "|bias of CFBC <nu>| / <nu>")):
         pts = [(r["cost"], r[key]) for r in rows if r.get(key) is not None
                and np.isfinite(r[key]) and r[key] > 0]
         if pts:
             c, e = zip(*sorted(pts))
             a1.loglog(c, e, "o-", label=label)
+    from matplotlib.ticker import NullFormatter
+    a1.xaxis.set_minor_formatter(NullFormatter())
     a1.set_xlabel("wall-clock s per unit simulated time (CVBC 24x24)")
     a1.set_ylabel("relative error")
     a1.axhline(0.01, color="0.6", lw=0.8, ls="--")

@@ -7,9 +7,11 @@ grains), measured here on this machine:
 - a dense sheared packing (the 576-grain compacted state of ../shared/bench, mu = 0.5):
   CVBC at v = 0.01 over a strain of 3 — the energy-audit residual per unit work of the
   walls, the steady-state <sigma>, <N> and <Z> (second half); CFBC at N = 1e-3 from the
-  same state — <nu>. Each observable's bias is against its value extrapolated to dt -> 0
-  (a straight line through the three smallest dt), beside its block-averaged standard
-  error (a bias below it is not resolved);
+  same state — <nu>; the observables on four copies of the state side by side
+  (`--tile`), which averages four times as many slip events. Each observable's bias is
+  against its value extrapolated to dt -> 0 (a line through dt <= t_col/35 weighted by
+  the block-averaged standard errors), marked where it exceeds twice its standard error
+  (a smaller bias is not resolved);
 - cost: wall-clock seconds per unit of simulated time of the CVBC run, and `mpigran
   bench` particle-steps per second; and the cost of the skin at the default dt.
 
@@ -67,7 +69,7 @@ def restitution(dt, nphase=32, v0=0.1):
     return float(np.mean(out)) / math.exp(-TC / 2) - 1.0
 
 
-def scene_text(dt, kind, strain):
+def scene_text(dt, kind, strain, tile=1):
     stage = ('type = "shear_cvbc"\nvelocity = 0.01' if kind == "cvbc" else
              'type = "shear_cfbc"\nvelocity = 0.01\nnormal_stress = 1e-3')
     return f"""
@@ -79,6 +81,7 @@ dt = {dt!r}
 [init]
 lammps_data = "../../../shared/bench/c24.data.gz"
 soft_start = true
+tile_x = {tile}
 [output]
 series_every = 100
 [[stages]]
@@ -87,8 +90,8 @@ strain = {strain}
 """
 
 
-def shear(dt, kind, strain, tmp):
-    scene = parse_scene(scene_text(dt, kind, strain), BENCH_DIR)
+def shear(dt, kind, strain, tmp, tile=1):
+    scene = parse_scene(scene_text(dt, kind, strain, tile), BENCH_DIR)
     t0 = time.perf_counter()
     run = mpigran.run(scene, os.path.join(tmp, f"{kind}_{dt:.6f}"))
     wall = time.perf_counter() - t0
@@ -100,17 +103,30 @@ def shear(dt, kind, strain, tmp):
     return {"wall": wall, "sim_time": sim_time, "audit": abs(resid) / abs(work), **res}
 
 
-def extrapolate(dts, vals):
-    """Value at dt -> 0 of the straight line through the three smallest dt."""
-    o = np.argsort(dts)[:3]
-    b, a = np.polyfit(np.asarray(dts)[o], np.asarray(vals)[o], 1)
-    return float(a)
+def extrapolate(dts, vals, sems, dt_max):
+    """Value at dt -> 0, and its standard error, of the straight line fitted to the
+    points with dt <= dt_max, weighted by their standard errors."""
+    dts, vals, sems = (np.asarray(v, float) for v in (dts, vals, sems))
+    o = dts <= dt_max
+    w = 1.0 / sems[o]
+    A = np.stack([np.ones(o.sum()), dts[o]], axis=1) * w[:, None]
+    coef, *_ = np.linalg.lstsq(A, vals[o] * w, rcond=None)
+    cov = np.linalg.inv(A.T @ A)
+    return float(coef[0]), float(np.sqrt(cov[0, 0]))
+
+
+def _bias(r, k, digits):
+    mark = "*" if r[f"z_{k}"] > 2.0 else ""
+    return f"{r[f'err_{k}'] * 100:.{digits}f}%{mark}"
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--divs", nargs="+", type=float, default=DIVS, help="t_col / dt values")
     ap.add_argument("--strain", type=float, default=3.0)
+    ap.add_argument("--tile", type=int, default=4,
+                    help="copies of the 576-grain state side by side for the sheared "
+                         "observables (a wider layer averages more slip events)")
     ap.add_argument("--out")
     ap.add_argument("--plot")
     ap.add_argument("--json")
@@ -122,23 +138,31 @@ def main():
         dt = TC / div
         en = restitution(dt)
         cv = shear(dt, "cvbc", a.strain, tmp)
-        cf = shear(dt, "cfbc", a.strain, tmp)
+        cvt = shear(dt, "cvbc", a.strain, tmp, a.tile) if a.tile > 1 else cv
+        cf = shear(dt, "cfbc", a.strain, tmp, a.tile)
         rate = bench(os.path.join(BENCH_DIR, "c24_shear.toml"), 1, 20000,
                      [f"run.dt={dt!r}"])["particle_steps_per_s"]
         rows.append({"div": div, "dt": dt, "dt_over_tcol": 1.0 / div, "en": en,
-                     "audit": cv["audit"], "sigma": cv["sigma_mean"],
-                     "sigma_sem": cv["sigma_sem"], "N": cv["N_mean"], "N_sem": cv["N_sem"],
-                     "Z": cv["Z_mean"], "Z_sem": cv["Z_sem"], "nu": cf["nu_mean"],
+                     "audit": cv["audit"], "sigma": cvt["sigma_mean"],
+                     "sigma_sem": cvt["sigma_sem"], "N": cvt["N_mean"],
+                     "N_sem": cvt["N_sem"], "Z": cvt["Z_mean"], "Z_sem": cvt["Z_sem"],
+                     "nu": cf["nu_mean"],
                      "nu_sem": cf["nu_sem"], "cost": cv["wall"] / cv["sim_time"],
                      "rate": rate})
         print(json.dumps(rows[-1]), flush=True)
     dts = [r["dt"] for r in rows]
-    ref = {k: extrapolate(dts, [r[k] for r in rows]) for k in ("sigma", "N", "Z", "nu")}
+    # the dt -> 0 reference: a weighted line through dt <= t_col/35 (where the biases of
+    # e_n and the audit are already small against the observables' scatter)
+    ext = {k: extrapolate(dts, [r[k] for r in rows], [r[k + "_sem"] for r in rows],
+                          TC / 35 * 1.0001) for k in ("sigma", "N", "Z", "nu")}
+    ref = {k: v[0] for k, v in ext.items()}
     for r in rows:
         r["err_en"] = abs(r["en"])
         r["err_audit"] = r["audit"]
         for k in ("sigma", "N", "Z", "nu"):
             r[f"err_{k}"] = abs(r[k] - ref[k]) / abs(ref[k])
+            # the bias in units of its standard error (the point's and the reference's)
+            r[f"z_{k}"] = abs(r[k] - ref[k]) / math.hypot(r[k + "_sem"], ext[k][1])
     skins = []
     for skin in (0.05, 0.1, 0.2, 0.4, 0.8):
         res = bench(os.path.join(BENCH_DIR, "c100_shear.toml"), 1, 3000,
@@ -149,14 +173,17 @@ def main():
          "<N> (bias)", "<Z> (bias)", "CFBC <nu> (bias)", "s per unit time", "M/s"],
         [[f"{r['div']:g}", f"{r['dt']:.4f}", f"{r['en'] * 100:+.2f}%",
           f"{r['audit'] * 100:.2g}%",
-          f"{r['sigma']:.3e} ± {r['sigma_sem']:.1e} ({r['err_sigma'] * 100:.1f}%)",
-          f"{r['N']:.3e} ± {r['N_sem']:.1e} ({r['err_N'] * 100:.1f}%)",
-          f"{r['Z']:.3f} ± {r['Z_sem']:.3f} ({r['err_Z'] * 100:.1f}%)",
-          f"{r['nu']:.4f} ± {r['nu_sem']:.4f} ({r['err_nu'] * 100:.2f}%)",
+          f"{r['sigma']:.3e} ± {r['sigma_sem']:.1e} ({_bias(r, 'sigma', 1)})",
+          f"{r['N']:.3e} ± {r['N_sem']:.1e} ({_bias(r, 'N', 1)})",
+          f"{r['Z']:.3f} ± {r['Z_sem']:.3f} ({_bias(r, 'Z', 1)})",
+          f"{r['nu']:.4f} ± {r['nu_sem']:.4f} ({_bias(r, 'nu', 2)})",
           f"{r['cost']:.4f}", f"{r['rate'] / 1e6:.2f}"] for r in rows])
     text = (f"t_col = {TC:.4f} (lightest pair); CVBC/CFBC from the c24 state, v = 0.01, "
-            f"strain {a.strain}; dt -> 0 values: <sigma> {ref['sigma']:.4e}, <N> "
-            f"{ref['N']:.4e}, <Z> {ref['Z']:.4f}, <nu> {ref['nu']:.4f}\n\n" + table +
+            f"strain {a.strain}; audit on the 576 grains, the sheared observables on "
+            f"{a.tile} copies side by side ({576 * a.tile} grains); dt -> 0 values "
+            "(weighted line through dt <= t_col/35): " +
+            ", ".join(f"<{k}> {ext[k][0]:.4g} ± {ext[k][1]:.2g}" for k in ext) +
+            "; bias in brackets, * where it exceeds twice its standard error\n\n" + table +
             "\nSkin at dt = 0.02 (c100, 1 rank):\n\n" +
             md_table(["skin", "M/s", "rebuilds in 3000 steps"], skins))
     write(text, a.out)
