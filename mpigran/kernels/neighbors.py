@@ -20,23 +20,15 @@ KEY_SHIFT = np.int64(1) << np.int64(31)
 _CY_OFFSET = 1 << 20
 
 
-@njit(cache=True, inline="always")
-def _spread(v):
-    # the bits of a 16-bit integer moved to the even positions of a 32-bit one
-    v &= 0xFFFF
-    v = (v | (v << 8)) & 0x00FF00FF
-    v = (v | (v << 4)) & 0x0F0F0F0F
-    v = (v | (v << 2)) & 0x33333333
-    v = (v | (v << 1)) & 0x55555555
-    return v
-
-
 @njit(cache=True)
 def order_keys(C, ids, n, prm):
-    """Global sort key of each grain: the Morton (Z-order) index of its cell on a fixed
-    global grid of cells about one grain wide, at its reference position, then its id.
-    Z-order keeps a grain's neighbours close in memory (better than rows of cells, whose
-    neighbours one row up are a box length away)."""
+    """Global sort key of each grain: the row-major index of its cell on a fixed global
+    grid of cells about one grain wide, at its reference position, then its id. Rows
+    one grain tall keep the force loop's working set to about two rows of grains (a few
+    hundred KiB for a box 3000 wide), and the neighbour search, which runs over rows of
+    its own cells, gathers its grains nearly in memory order. Measured against Z-order
+    (Morton) of the same cells (docs/SCALING.md): equal at 10^4 grains, 4% faster at
+    10^5 and 7% at 10^6 on one rank, rebuilds included."""
     L = prm[P_L]
     ncx = min(max(1, int(L)), 65535)
     cw = L / ncx
@@ -44,7 +36,7 @@ def order_keys(C, ids, n, prm):
     for i in range(n):
         cx = min(int(C[i, XREF] / cw), ncx - 1)
         cy = min(max(int(np.floor((C[i, YREF] - prm[P_Y0]) / cw)), 0), 65535)
-        z = _spread(np.int64(cx)) | (_spread(np.int64(cy)) << 1)
+        z = np.int64(cy) * ncx + cx
         key[i] = z * KEY_SHIFT + ids[i]
     return key
 
@@ -259,7 +251,7 @@ def _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit,
 
 @njit(cache=True)
 def _global_order(C, ids, n_own, n_tot, prm, pa, pb):
-    """Put pairs in the global order: by the (Z-order cell, id) key of their first grain,
+    """Put pairs in the global order: by the (cell row, id) key of their first grain,
     then by the id of the second."""
     key = order_keys(C, ids, n_tot, prm)
     pos = np.empty(n_tot, np.int64)
