@@ -5,6 +5,9 @@ Then the report (<nu> and <Z> against N).
 
     nice -n 19 python jobs/paper/sweep_cfbc.py --reduced --out runs/cfbc_reduced
     nice -n 19 python jobs/paper/sweep_cfbc.py --out runs/cfbc      # strain 1 each: hours
+    # a subset, longer: the self-organised plateau at v = 1e-4
+    python jobs/paper/sweep_cfbc.py --mu 0.5 --velocity 1e-4 --normal-stress 1e-6 1e-5 \
+        1e-4 1e-3 --strain 3 --seeds 1 2 --out runs/cfbc_long
 
 Resumable: finished points (a /results/<i>_shear_cfbc group) are skipped, interrupted
 ones continue from their checkpoint.
@@ -47,10 +50,17 @@ def main(argv=None):
     ap = common_args(__doc__.splitlines()[0], "runs/sweep_cfbc")
     ap.add_argument("--strain", type=float, help="shear strain per run (override)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[1])
+    ap.add_argument("--mu", type=float, nargs="+", help="only these friction coefficients")
+    ap.add_argument("--velocity", type=float, nargs="+", help="only these wall velocities")
+    ap.add_argument("--normal-stress", type=float, nargs="+", help="only these N")
     args = ap.parse_args(argv)
     spec = REDUCED if args.reduced else FULL
     if args.strain:
         spec = [(mu, v, n, args.strain) for mu, v, n, _ in spec]
+    for k, col in (("mu", 0), ("velocity", 1), ("normal_stress", 2)):
+        keep = getattr(args, k)
+        if keep:
+            spec = [p for p in spec if any(abs(p[col] - x) <= 1e-12 * abs(x) for x in keep)]
     return main_common(args, [p for seed in args.seeds for p in points(spec, seed)])
 
 
