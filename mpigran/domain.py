@@ -60,6 +60,22 @@ class World:
     def bcast(self, obj):
         return obj if self.size == 1 else self.comm.bcast(obj, root=0)
 
+    def allgather(self, obj):
+        return [obj] if self.size == 1 else self.comm.allgather(obj)
+
+    def alltoall(self, objs):
+        """objs[r] goes to rank r; returns what every rank sent to this one."""
+        return list(objs) if self.size == 1 else self.comm.alltoall(objs)
+
+    # point to point, for streaming rows to the writer (``rows.stream``)
+    _STREAM_TAG = 77
+
+    def send_to_root(self, obj):
+        self.comm.send(obj, dest=0, tag=self._STREAM_TAG)
+
+    def recv_from(self, rank):
+        return self.comm.recv(source=rank, tag=self._STREAM_TAG)
+
     def barrier(self):
         if self.size > 1:
             self.comm.Barrier()

@@ -305,9 +305,42 @@ def _read_attrs(obj):
     return {k: _py(v) for k, v in obj.attrs.items()}
 
 
+class Streamed:
+    """Datasets written slice by slice: ``spec`` maps each name to (dtype, shape of a
+    row), ``lengths`` lists, per piece, each dataset's rows in it, and ``pieces``
+    yields the pieces (dicts of arrays) in order — on an MPI run rank 0 receives them
+    from the other ranks one at a time (``rows.stream``). In an ``arrays`` dict its
+    datasets go into the group that holds it, under their own names."""
+
+    def __init__(self, spec, lengths, pieces):
+        self.spec = spec
+        self.lengths = lengths
+        self.pieces = pieces
+
+    def write_into(self, group):
+        totals = {k: sum(ln[k] for ln in self.lengths) for k in self.spec}
+        ds = {}
+        for k, (dtype, inner) in self.spec.items():
+            if np.dtype(dtype).kind not in "biuf":
+                raise TypeError(f"array '{k}': unsupported dtype {dtype}")
+            ds[k] = group.create_dataset(k, shape=(totals[k],) + tuple(inner), dtype=dtype)
+        off = dict.fromkeys(self.spec, 0)
+        for piece in self.pieces:
+            for k in self.spec:
+                a = np.asarray(piece[k])
+                if a.shape[0]:
+                    ds[k][off[k]:off[k] + a.shape[0]] = a
+                off[k] += a.shape[0]
+        for k in self.spec:
+            if off[k] != totals[k]:
+                raise ValueError(f"array '{k}': {off[k]} rows streamed, {totals[k]} announced")
+
+
 def _write_arrays(group, arrays):
     for name, value in arrays.items():
-        if isinstance(value, dict):
+        if isinstance(value, Streamed):
+            value.write_into(group)
+        elif isinstance(value, dict):
             _write_arrays(group.create_group(name), value)
         else:
             arr = np.asarray(value)

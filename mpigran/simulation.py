@@ -16,6 +16,7 @@ from . import __version__
 from .domain import world as _world, StripDomain
 from .engine import Engine, SimulationError, collision_time, history_rows
 from .io import InputError, RunFile, write_checkpoint, read_checkpoint
+from .rows import redistribute, stream
 from .kernels import layout as K
 from .measure import series_row, grain_area
 from .protocols import make_stage
@@ -281,72 +282,57 @@ class Simulation:
                        f"initial state and the walls and {losses:.4g} lost: the "
                        f"integration is unstable; reduce run.dt (now {self.engine.dt:.4g})")
 
-    def collect(self, saved=None):
-        """Owned grains of every rank on rank 0, sorted by id (None elsewhere): of the
+    def _rows(self, saved=None, contacts=False):
+        """This rank's slice of the global id order (``rows.redistribute``) of the owned
+        grains, their history copies and, with ``contacts``, the contacts: of the
         current state, or of one kept by ``Engine.saved_state``."""
         e = self.engine
         if saved is None:
             g = e.grains
             n = g.n_own
-            mine = {"ids": g.ids[:n].copy(), "G": g.G[:n].copy(), "C": g.C[:n].copy(),
-                    "F": e.F[:n].copy(), "hist": e.history_rows()}
+            ids, G, C, F = g.ids[:n], g.G[:n], g.C[:n], e.F[:n]
+            hi, hj, hs = e.history_rows()
         else:
             n = saved["n_own"]
-            mine = {"ids": saved["ids"][:n], "G": saved["G"], "C": saved["C"],
-                    "F": saved["F"],
-                    "hist": history_rows(saved["ids"], n, saved["pa"], saved["pb"],
-                                         saved["S"], saved["wi"], saved["wk"], saved["WS"],
-                                         e.walls.ids)}
-        parts = self.world.gather(mine)
-        if parts is None:
-            return None
-        ids = np.concatenate([p["ids"] for p in parts])
-        order = np.argsort(ids)
-        out = {k: np.concatenate([p[k] for p in parts])[order] for k in ("ids", "G", "C", "F")}
-        hi = np.concatenate([p["hist"][0] for p in parts])
-        hj = np.concatenate([p["hist"][1] for p in parts])
-        hs = np.concatenate([p["hist"][2] for p in parts])
-        o = np.lexsort((hj, hi))
-        out["hist"] = (hi[o], hj[o], hs[o])
-        return out
+            ids, G, C, F = saved["ids"][:n], saved["G"], saved["C"], saved["F"]
+            hi, hj, hs = history_rows(saved["ids"], n, saved["pa"], saved["pb"], saved["S"],
+                                      saved["wi"], saved["wk"], saved["WS"], e.walls.ids)
+        sets = {"grains": (ids, None, {"ids": ids, "G": G, "C": C, "F": F}),
+                "hist": (hi, hj, {"i": hi, "j": hj, "s": hs})}
+        if contacts:
+            from .measure import contact_forces
+            ci, cj, fn, ft = contact_forces(e)
+            sets["contacts"] = (ci, cj, {"contact_i": ci, "contact_j": cj, "fn": fn, "ft": ft})
+        return {k: v[2] for k, v in redistribute(self.world, ids, sets).items()}
 
-    def _grain_arrays(self, st):
-        G = st["G"]
-        return {"id": st["ids"], "x": G[:, K.X], "y": G[:, K.Y], "vx": G[:, K.VX],
+    @staticmethod
+    def _grain_fields(gr):
+        G = gr["G"]
+        return {"id": gr["ids"], "x": G[:, K.X], "y": G[:, K.Y], "vx": G[:, K.VX],
                 "vy": G[:, K.VY], "omega": G[:, K.W], "radius": G[:, K.R]}
 
-    def _contact_arrays(self):
-        from .measure import contact_forces
-        parts = self.world.gather(contact_forces(self.engine))
-        if parts is None:
-            return None
-        ci = np.concatenate([p[0] for p in parts])
-        cj = np.concatenate([p[1] for p in parts])
-        fn = np.concatenate([p[2] for p in parts])
-        ft = np.concatenate([p[3] for p in parts])
-        o = np.lexsort((cj, ci))
-        return {"contact_i": ci[o], "contact_j": cj[o], "fn": fn[o], "ft": ft[o]}
+    def _state_fields(self, final):
+        """The datasets of a snapshot (or, ``final``, of /final with the histories), this
+        rank's slice of them."""
+        sl = self._rows(contacts=self.scene.output.contacts)
+        fields = self._grain_fields(sl["grains"])
+        if final:
+            h = sl["hist"]
+            fields.update({"history_i": h["i"], "history_j": h["j"], "history_s": h["s"]})
+        if "contacts" in sl:
+            fields.update(sl["contacts"])
+        return fields
 
     def snapshot(self):
-        st = self.collect()
-        extra = self._contact_arrays() if self.scene.output.contacts else None
+        rows = stream(self.world, self._state_fields(final=False))
         if self.run_file is not None:
-            arr = self._grain_arrays(st)
-            if extra:
-                arr.update(extra)
-            self.run_file.write_snapshot(self.engine.step, arr)
+            self.run_file.write_snapshot(self.engine.step, {"rows": rows})
 
     def write_final(self):
-        st = self.collect()
-        extra = self._contact_arrays() if self.scene.output.contacts else None
+        rows = stream(self.world, self._state_fields(final=True))
         if self.run_file is None:
             return
-        arr = self._grain_arrays(st)
-        hi, hj, hs = st["hist"]
-        arr.update({"history_i": hi, "history_j": hj, "history_s": hs})
-        if extra:
-            arr.update(extra)
-        self.run_file.write_final(arr)
+        self.run_file.write_final({"rows": rows})
         w = self.engine.walls
         self.run_file.write_walls({"id": w.ids, "x": np.mod(w.gx + w.state[w.side, K.WOFF],
                                                             self.length),
@@ -357,23 +343,25 @@ class Simulation:
         """checkpoint.h5 of the current state, or of the last good one (``good``: what
         ``_keep_good`` kept at the last output that passed the checks)."""
         saved, meta = good if good is not None else (None, None)
-        st = self.collect(saved)
+        sl = self._rows(saved)
+        gr, h = sl["grains"], sl["hist"]
+        fields = {f"grains/{k}": gr[k] for k in ("ids", "G", "C", "F")}
+        fields.update({f"history/{k}": h[k] for k in "ijs"})
+        if meta is None:
+            meta = self._meta()
+        rows = stream(self.world, fields)
         if self.run_file is None:
             return
         self.run_file.flush()
         e = self.engine
         w = e.walls
-        hi, hj, hs = st["hist"]
         wstate = w.state if saved is None else saved["walls"]
-        arrays = {"grains": {"ids": st["ids"], "G": st["G"], "C": st["C"], "F": st["F"]},
+        arrays = {"rows": rows,
                   "walls": {"gx": w.gx, "side": w.side, "ids": w.ids, "start": w.start,
-                            "state": wstate},
-                  "history": {"i": hi, "j": hj, "s": hs}}
-        if meta is None:
-            meta = self._meta()
-        elif not isinstance(meta["stage_rows"], str):
-            rows, n = meta["stage_rows"]
-            meta = {**meta, "stage_rows": json.dumps(rows[:n])}
+                            "state": wstate}}
+        if not isinstance(meta["stage_rows"], str):
+            rws, n = meta["stage_rows"]
+            meta = {**meta, "stage_rows": json.dumps(rws[:n])}
         attrs = {"scene": self.scene.to_toml(),
                  "step": e.step if saved is None else saved["step"],
                  "rebuilds": e.rebuilds if saved is None else saved["rebuilds"],

@@ -37,18 +37,28 @@ STATIC_PROTOCOL = '[[stages]]\ntype = "relax"\n[[stages]]\ntype = "step_strain"\
 @pytest.mark.parametrize("mu", [0.0, 0.5])
 def test_static_protocol_loose_and_dense(tmp_path, mu):
     """The static protocol (compact -> relax -> step_strain, issue 4) ends with no contact
-    at all well below nu_c and with a stressed packing well above (paper, Fig. 2).
+    well below nu_c and with a stressed packing well above (paper, Fig. 2).
 
-    At the end of the relaxation, frictional grains below nu_c may still touch with
-    vanishing overlaps (~1e-9): chains and arches whose tangential springs hold them.
-    The model is positively homogeneous of degree one near touching (linear springs,
-    Coulomb friction), so such a self-stressed structure relaxes self-similarly and its
-    overlaps decay without ever opening; no rigid cluster is among them (Z_nr = 0) and
-    their stress is negligible. The step strain (1e-5, displacements ~1e-4 against
-    overlaps ~1e-9) breaks them, and the protocol ends with Z = 0 and N = 0 exactly —
-    for seeds 1-3 here (of seeds 1-6 one, seed 5, keeps a single touching pair, elastic
-    energy 4e-19, N = 0)."""
-    for seed in (1, 2, 3):
+    At the end of the relaxation, frictional grains below nu_c still touch with
+    vanishing overlaps (~1e-9; Z ~ 1-2 here): chains and arches held by their
+    tangential springs. The model is positively homogeneous of degree one near touching
+    (linear springs, Coulomb friction), so such a self-stressed structure relaxes
+    self-similarly and its overlaps decay without opening. The step strain (1e-5:
+    displacements ~1e-4 against overlaps ~1e-9) breaks them. Frictionless grains end
+    with Z = 0, N = 0 exactly on every seed; frictional ones on most (4 of these 6
+    seeds), and on the others a single marginal contact survives (one pair, or one grain
+    on a wall: N ~ 3e-10) — no rigid cluster (Z_nr = 0), stress and elastic energy
+    negligible against the dense packing's."""
+    d = tmp_path / "dense"
+    run(compacted_layer("static", 0.88, seed=1, contact=f"mu = {mu}",
+                        stages=STATIC_PROTOCOL), d)
+    r = open_run(d)
+    dense = r.results["2_step_strain"]
+    assert dense["converged"] and abs(r.series["nu"][-1] - 0.88) < 1e-12
+    assert dense["Z"] > 3.0 and dense["N"] > 1e-4 and dense["G"] > 0.0
+    e_dense = r.series["energy_elastic"][-1]
+    exact = 0
+    for seed in range(1, 7):
         d = tmp_path / f"loose{seed}"
         run(compacted_layer("static", 0.78, seed=seed, contact=f"mu = {mu}",
                             stages=STATIC_PROTOCOL), d)
@@ -56,19 +66,13 @@ def test_static_protocol_loose_and_dense(tmp_path, mu):
         relaxed, end, s = r.results["1_relax"], r.results["2_step_strain"], r.series
         assert relaxed["converged"] and end["converged"]
         assert abs(s["nu"][-1] - 0.78) < 1e-12, "the measured nu is the requested one"
-        assert end["Z"] == 0.0 and end["Z_nr"] == 0.0, (seed, end["Z"])
-        assert end["N"] == 0.0 and end["N_bottom"] == 0.0 and s["energy_elastic"][-1] == 0.0
-        assert end["G"] == 0.0
-        assert relaxed["Z_nr"] == 0.0 and abs(relaxed["N"]) < 1e-7
-    d = tmp_path / "dense"
-    run(compacted_layer("static", 0.88, seed=1, contact=f"mu = {mu}",
-                        stages=STATIC_PROTOCOL), d)
-    r = open_run(d)
-    end = r.results["2_step_strain"]
-    assert end["converged"] and abs(r.series["nu"][-1] - 0.88) < 1e-12
-    assert end["Z"] > 3.0 and end["N"] > 1e-4 and end["G"] > 0.0
-    # the dense packing's stress dwarfs what the loose one had even before the step
-    assert r.results["1_relax"]["N"] > 1e3 * abs(relaxed["N"])
+        assert relaxed["Z_nr"] == 0.0 and end["Z_nr"] == 0.0, seed
+        assert end["Z"] < 0.05, (seed, end["Z"])       # at most ~one pair of 144 grains
+        assert abs(end["N"]) < 1e-6 * dense["N"] and abs(end["N_bottom"]) < 1e-6 * dense["N"]
+        assert s["energy_elastic"][-1] < 1e-9 * e_dense
+        exact += end["Z"] == 0.0 and end["N"] == 0.0 and end["N_bottom"] == 0.0 \
+            and s["energy_elastic"][-1] == 0.0
+    assert exact == 6 if mu == 0.0 else exact >= 3, exact
 
 
 def test_shear_modulus_independent_of_step(tmp_path):

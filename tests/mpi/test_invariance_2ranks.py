@@ -41,3 +41,46 @@ def test_two_ranks_equal_one(tmp_path_factory, shear):
         for k in a.series:
             assert np.array_equal(a.series[k], b.series[k], equal_nan=True), k
     w.barrier()
+
+
+@pytest.mark.mpi(min_size=2)
+def test_output_never_gathers_the_system_on_one_rank(tmp_path_factory, monkeypatch):
+    """SPEC §7: beyond ~10^7 grains output must not need the whole system on one rank.
+    The writers redistribute the rows by id range (each rank ends with one contiguous
+    slice of the global id order) and rank 0 writes the slices one after another: no
+    message or slice it holds has more than its share of the grains, and the file is
+    the one-rank run's (above)."""
+    w = world()
+    assert w.size == 2, "launch with the project's own mpiexec -n 2"
+    base = w.bcast(str(tmp_path_factory.mktemp("stream")) if w.root else None)
+    biggest = []
+    real_recv = type(w).recv_from
+
+    def recv(self, rank):
+        piece = real_recv(self, rank)
+        biggest.append(len(piece["id"] if "id" in piece else piece["grains/ids"]))
+        return piece
+
+    monkeypatch.setattr(type(w), "recv_from", recv)
+    scene = sheared_layer("shear_cvbc").with_overrides(["output.snapshot_every=500",
+                                                        "output.contacts=true"])
+    sim = _run(scene, os.path.join(base, "par"), w)
+    n = sim.n_grains
+    sl = sim._rows(contacts=True)
+    ids = sl["grains"]["ids"]
+    assert np.all(np.diff(ids) > 0)
+    every = w.allgather((ids.min(initial=n), ids.max(initial=-1), ids.size))
+    assert sum(c for _, _, c in every) == n
+    # contiguous ranges in rank order, each well below the whole
+    assert every[0][1] < every[1][0]
+    assert max(c for _, _, c in every) < 0.75 * n
+    problem = None
+    if w.root:
+        # the pieces rank 0 received: snapshots, the final state, checkpoints
+        r = open_run(os.path.join(base, "par"))
+        if not biggest or max(biggest) >= 0.75 * n:
+            problem = f"rank 0 received {max(biggest, default=0)} of {n} grains at once"
+        elif not (r.final["id"].size == n and np.all(np.diff(r.final["id"]) > 0)):
+            problem = "/final is not every grain sorted by id"
+    problem = w.bcast(problem)        # every rank fails together (no hang)
+    assert problem is None, problem
