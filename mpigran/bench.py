@@ -3,6 +3,7 @@ set-up excluded."""
 import time
 
 from .domain import world as _world
+from .kernels import layout as K
 from .protocols import make_stage
 from .simulation import Simulation
 
@@ -45,7 +46,12 @@ def bench(scene, steps, warmup=50):
            "particle_steps_per_s": sim.n_grains * steps / dt,
            "rebuilds": e.rebuilds - r0, "frictional": e.frictional, "dt": e.dt,
            "scene": scene.name}
+    out["length"] = e.L
+    out["height"] = e.walls.h
+    out["rmax"] = float(e.prm[K.P_CELL] - e.skin) / 2.0
+    out["skin"] = e.skin
     if e.domain is not None:
+        out["ghosts_per_rank"] = w.max(int(e.grains.n_ghost))
         # per-step split on the slowest rank: kernels, halo refresh, rebuilds, global
         # reductions (waiting for other ranks included), and Python overhead (the rest)
         tm = dict(e.domain.timers)

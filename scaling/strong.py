@@ -13,6 +13,7 @@ Efficiency = rate(P) / (P rate(1)). Writes a Markdown table and a PNG.
         --launcher "srun" --out strong.md
 """
 import argparse
+import json
 import os
 import sys
 
@@ -32,8 +33,9 @@ def main():
     ap.add_argument("--launcher", help='e.g. "srun" or "mpirun" (default: mpiexec here)')
     ap.add_argument("--out")
     ap.add_argument("--plot")
+    ap.add_argument("--json", help="write every bench result here (scaling/model.py fits them)")
     a = ap.parse_args()
-    rows, curves = [], {}
+    rows, curves, raw = [], {}, []
     for st in a.states:
         scene = os.path.join(ROOT, "jobs", "bench", f"{st}_shear.toml")
         sets = [f"init.tile_x={a.tile}", f"output.energy_audit={a.audit == 'on'}".lower()]
@@ -49,12 +51,16 @@ def main():
             rows.append([label, res["grains"], p, f"{rate / 1e6:.2f}", f"{eff:.2f}"]
                         + split_cells(res))
             curves.setdefault(label, []).append((p, rate, eff))
+            raw.append({"state": st, "tile": a.tile, **res})
             print(rows[-1], flush=True)
     text = (f"Strong scaling, free-grain steps per second (M/s), energy audit {a.audit}; "
             "efficiency against the first rank count; µs per step on the slowest rank\n\n"
             + md_table(["state", "grains", "ranks", "M/s", "efficiency"]
                        + [f"{k} µs" for k in SPLIT], rows))
     write(text, a.out)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(raw, f, indent=1)
     if a.plot:
         from mpigran.analysis import plot_scaling
         plot_scaling(curves, a.plot, "strong scaling (same state on P ranks)")

@@ -1,0 +1,129 @@
+"""The strip performance model of docs/SCALING.md, fitted to `strong.py --json` output.
+
+Per step, on each of P strips of a box of length L (grains per unit area rho; halo =
+cutoff + skin = 2 r_max + 2 skin; g = 2 halo L rho ghosts per rank):
+
+    T(P) = t_g (N/P + g/4) (1 + b) + t_h g + t_s + 2 t_r (log2 P - 1)
+
+fitted to one- and two-rank measurements of a large and a small state:
+- t_g: compute and rebuilds per owned grain-step, 1 / (one-rank rate of the large state);
+- g/4: the pairs with a ghost are computed on both ranks (about half of the halo lies
+  within a cutoff of the edge, each with about half its pairs across);
+- b: load imbalance, the reduce share (waiting included) of a two-rank step of the
+  large state;
+- t_h: halo refresh per ghost and step (halo µs / ghosts, large state, two ranks);
+- t_s: the fixed cost of the step's blocking collectives (reduce µs of the small state
+  on two ranks, where imbalance is small in absolute terms);
+- t_r: per allreduce stage on a cluster interconnect — an assumption (10 µs), which this
+  machine cannot measure; it matters only beyond ~10^3 ranks.
+
+Prints the fitted parameters, the model beside every measured multi-rank point, and the
+predicted efficiency E = t_g N / (P T) of square boxes (h = l) for 10^6..10^8 grains on
+64..1024 ranks, for the paper's radii (Gaussian cut at 0.9) and the bench states'.
+
+    python scaling/strong.py --states c100 c316 --ranks 1 2 --json docs/strong.json
+    python scaling/model.py docs/strong.json --out docs/model.md
+"""
+import argparse
+import json
+import math
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import md_table, write  # noqa: E402
+
+T_R = 10.0            # µs per allreduce stage on a cluster (assumed)
+SIZES = (10 ** 6, 10 ** 7, 10 ** 8)
+RANKS = (64, 128, 256, 512, 1024)
+
+
+def halo(rmax, skin):
+    return 2.0 * rmax + 2.0 * skin
+
+
+def step_us(p, n, length, rho, hw, prm):
+    g = 2.0 * hw * length * rho if p > 1 else 0.0
+    # the stages of the reductions beyond the two-rank one that t_s measured
+    stages = 2.0 * prm["t_r"] * (math.log2(p) - 1.0) if p > 2 else 0.0
+    fixed = prm["t_s"] if p > 1 else 0.0
+    return (prm["t_g"] * (n / p + g / 4.0) * (1.0 + (prm["b"] if p > 1 else 0.0))
+            + prm["t_h"] * g + fixed + stages)
+
+
+def efficiency(p, n, length, rho, hw, prm):
+    return prm["t_g"] * n / (p * step_us(p, n, length, rho, hw, prm))
+
+
+def fit(results, large, small):
+    def pick(state, ranks):
+        for r in results:
+            if r["state"] == state and r["ranks"] == ranks and r.get("tile", 1) == 1:
+                return r
+        sys.exit(f"no {state} result on {ranks} rank(s) in the input")
+    one, two, small2 = pick(large, 1), pick(large, 2), pick(small, 2)
+    us2 = two["us_per_step"]
+    total2 = 1e6 * two["seconds"] / two["steps"]
+    return {"t_g": 1e6 / one["particle_steps_per_s"],
+            "b": us2["reduce"] / total2,
+            "t_h": us2["halo"] / two["ghosts_per_rank"],
+            "t_s": small2["us_per_step"]["reduce"],
+            "t_r": T_R,
+            "rho": one["grains"] / (one["length"] * one["height"]),
+            "skin": one["skin"], "bench_rmax": one["rmax"]}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("strong_json", help="output of scaling/strong.py --json")
+    ap.add_argument("--large", default="c316")
+    ap.add_argument("--small", default="c100")
+    ap.add_argument("--paper-rmax", type=float, default=0.9,
+                    help="largest radius of the paper's grains (the default Gaussian cut)")
+    ap.add_argument("--out")
+    a = ap.parse_args()
+    with open(a.strong_json) as f:
+        results = json.load(f)
+    prm = fit(results, a.large, a.small)
+    lines = [f"Fitted: t_g = {prm['t_g'] * 1e3:.1f} ns per owned grain-step, b = "
+             f"{prm['b']:.3f}, t_h = {prm['t_h'] * 1e3:.1f} ns per ghost-step, t_s = "
+             f"{prm['t_s']:.1f} µs per step, t_r = {prm['t_r']:g} µs (assumed), "
+             f"rho = {prm['rho']:.3f} grains per unit area.\n"]
+    base = {r["state"]: r["particle_steps_per_s"] for r in results if r["ranks"] == 1}
+    rows = []
+    for r in results:
+        if r["ranks"] < 2 or r["state"] not in base:
+            continue
+        hw = halo(r["rmax"], r["skin"])
+        n = r["grains"]
+        model = efficiency(r["ranks"], n, r["length"], n / (r["length"] * r["height"]), hw,
+                           {**prm, "t_g": 1e6 / base[r["state"]]})
+        meas = r["particle_steps_per_s"] / (r["ranks"] * base[r["state"]])
+        rows.append([r["state"], n, r["ranks"], f"{meas:.2f}", f"{model:.2f}"])
+    lines.append("Measured against the model:\n")
+    lines.append(md_table(["state", "grains", "ranks", "measured efficiency", "model"],
+                          rows))
+    for label, rmax in ((f"Paper's radii (largest {a.paper_rmax:g})", a.paper_rmax),
+                        (f"Bench states' radii (largest {prm['bench_rmax']:.2g})",
+                         prm["bench_rmax"])):
+        hw = halo(rmax, prm["skin"])
+        table = []
+        for n in SIZES:
+            length = math.sqrt(n / prm["rho"])
+            cells = []
+            for p in RANKS:
+                w = length / p
+                if w < hw:
+                    cells.append("refused")
+                else:
+                    e = efficiency(p, n, length, prm["rho"], hw, prm)
+                    cells.append(f"{e:.2f} (w {w:.0f})")
+            table.append([f"10^{round(math.log10(n))}"] + cells)
+        lines.append(f"\n{label}: halo {hw:.1f}; efficiency (strip width w in grain "
+                     "diameters), square box\n")
+        lines.append(md_table(["grains"] + [str(p) for p in RANKS], table))
+    write("\n".join(lines), a.out)
+
+
+if __name__ == "__main__":
+    main()
