@@ -23,6 +23,7 @@ __all__ = [
     "open_run",
     "write_checkpoint",
     "read_checkpoint",
+    "read_checkpoint_attrs",
     "write_xyz",
     "write_lammps_dump",
 ]
@@ -690,8 +691,36 @@ def _fsync_path(path, directory=False):
         os.close(fd)
 
 
-def read_checkpoint(path):
-    """Inverse of write_checkpoint -> (arrays, attrs)."""
+_READ_BLOCK = 1 << 18
+
+
+def _read_rows(group, names, keep):
+    """The rows of datasets ``names`` of ``group`` for which ``keep(block)`` (a dict of
+    the block's arrays -> bool mask) holds, read block by block: a rank takes its share
+    of a checkpoint without holding the whole of it."""
+    n = group[names[0]].shape[0]
+    parts = {k: [] for k in names}
+    for b0 in range(0, n, _READ_BLOCK):
+        block = {k: group[k][b0:b0 + _READ_BLOCK] for k in names}
+        m = keep(block)
+        for k in names:
+            parts[k].append(block[k][m])
+    return {k: (np.concatenate(v) if v else group[k][:0]) for k, v in parts.items()}
+
+
+def read_checkpoint_attrs(path):
+    """The attributes of a complete checkpoint (what a restart decides its layout by)."""
+    return _open_checkpoint(path, lambda f, attrs: attrs)
+
+
+def read_checkpoint(path, owned=None):
+    """Inverse of write_checkpoint -> (arrays, attrs). ``owned(ids, C) -> bool mask``:
+    read only those grains and the history copies they own, block by block (a rank of
+    a restart takes its share without holding the whole system)."""
+    return _open_checkpoint(path, lambda f, attrs: (_checkpoint_arrays(f, owned), attrs))
+
+
+def _open_checkpoint(path, read):
     path = str(path)
     if not os.path.isfile(path):
         raise InputError(path, "no such checkpoint file")
@@ -700,12 +729,30 @@ def read_checkpoint(path):
             attrs = _read_attrs(f)
             if attrs.pop(_CHECKPOINT_MARK, None) != _CHECKPOINT_FORMAT:
                 raise InputError(path, "not a complete mpigran checkpoint")
-            arrays = _read_arrays(f)
+            return read(f, attrs)
     except InputError:
         raise
     except (OSError, KeyError, RuntimeError, ValueError, TypeError) as e:
         raise InputError(path, f"corrupt or unreadable checkpoint ({e})") from None
-    return arrays, attrs
+
+
+def _checkpoint_arrays(f, owned):
+    if owned is None:
+        return _read_arrays(f)
+    arrays = {k: _read_arrays(v) if isinstance(v, h5py.Group) else v[()]
+              for k, v in f.items() if k not in ("grains", "history")}
+    g = _read_rows(f["grains"], ["ids", "G", "C", "F"], lambda b: owned(b["ids"], b["C"]))
+    mine = np.sort(g["ids"])
+
+    def own_copy(b):
+        if mine.size == 0:
+            return np.zeros(b["i"].size, bool)
+        pos = np.minimum(np.searchsorted(mine, b["i"]), mine.size - 1)
+        return mine[pos] == b["i"]
+
+    arrays["grains"] = g
+    arrays["history"] = _read_rows(f["history"], ["i", "j", "s"], own_copy)
+    return arrays
 
 
 # --------------------------------------------------------------------------- OVITO export

@@ -15,7 +15,7 @@ import numpy as np
 from . import __version__
 from .domain import world as _world, StripDomain
 from .engine import Engine, SimulationError, collision_time, history_rows
-from .io import InputError, RunFile, write_checkpoint, read_checkpoint
+from .io import InputError, RunFile, write_checkpoint, read_checkpoint, read_checkpoint_attrs
 from .rows import redistribute, stream
 from .kernels import layout as K
 from .measure import series_row, grain_area
@@ -62,9 +62,13 @@ class Simulation:
         self.area = grain_area(self.engine, self.world)
 
     # ---- setup ---------------------------------------------------------------------
-    def _domain(self, grains, length, rmax, skin):
+    def _domain(self, grains, length, rmax, skin, dom=None):
+        """The strip decomposition and this rank's grains; ``dom``: a domain whose grains
+        were already selected (a restart reads only its own)."""
         if self.world.size == 1:
             return grains, None
+        if dom is not None:
+            return grains, dom
         dom = StripDomain(self.world, length, rmax, skin)
         return dom.select_owned(grains), dom
 
@@ -78,9 +82,9 @@ class Simulation:
                        stages[min(index, len(stages) - 1)].type)
 
     def _make_engine(self, grains, walls, length, rmax, y0, dt, history=None,
-                     from_refs=False, prime=True, stage_index=0):
+                     from_refs=False, prime=True, stage_index=0, dom=None):
         c = self.scene.contact
-        grains, dom = self._domain(grains, length, rmax, self.scene.run.skin)
+        grains, dom = self._domain(grains, length, rmax, self.scene.run.skin, dom)
         return Engine(grains, walls, length, c.kn, c.ks, c.gamma, c.mu, dt,
                       self.scene.run.skin, c.clamp_attraction, history=history,
                       domain=dom, rmax=rmax, y_origin=y0, from_refs=from_refs,
@@ -173,9 +177,19 @@ class Simulation:
         return ke, el
 
     def _restart(self, path):
-        arrays, attrs = read_checkpoint(path)
+        attrs = read_checkpoint_attrs(path)
         self.scene = parse_scene(attrs["scene"], os.path.dirname(os.path.abspath(path)),
                                  check_files=False)
+        dom = owned = None
+        if self.world.size > 1:
+            # each rank reads only the grains of its strip and their histories: a
+            # restart never holds the whole system on one rank
+            dom = StripDomain(self.world, float(attrs["length"]), float(attrs["rmax"]),
+                              self.scene.run.skin)
+
+            def owned(ids, C):
+                return dom.owner(C[:, K.XREF]) == dom.rank
+        arrays, attrs = read_checkpoint(path, owned)
         g = arrays["grains"]
         n = g["ids"].size
         from .state import Grains
@@ -196,7 +210,8 @@ class Simulation:
         self.engine = self._make_engine(grains, walls, self.length, self.rmax, self.y0,
                                         float(attrs["dt"]), history=history,
                                         from_refs=True, prime=False,
-                                        stage_index=int(attrs["stage_index"]))
+                                        stage_index=int(attrs["stage_index"]),
+                                        dom=dom)
         e = self.engine
         # forces of the checkpointed (synchronised) state, placed by id
         pos = np.searchsorted(g["ids"], e.grains.ids[:e.grains.n_own])
@@ -350,8 +365,13 @@ class Simulation:
         if meta is None:
             meta = self._meta()
         rows = stream(self.world, fields)
-        if self.run_file is None:
-            return
+        if self.run_file is not None:
+            self._write_checkpoint(rows, saved, meta)
+        # every rank returns once the file is in place (a restart in the same job must
+        # not read the previous one)
+        self.world.barrier()
+
+    def _write_checkpoint(self, rows, saved, meta):
         self.run_file.flush()
         e = self.engine
         w = e.walls

@@ -84,3 +84,45 @@ def test_output_never_gathers_the_system_on_one_rank(tmp_path_factory, monkeypat
             problem = "/final is not every grain sorted by id"
     problem = w.bcast(problem)        # every rank fails together (no hang)
     assert problem is None, problem
+
+
+@pytest.mark.mpi(min_size=2)
+def test_restart_reads_only_each_ranks_share(tmp_path_factory, monkeypatch):
+    """A restart on several ranks reads, on each, only the grains of its strip and the
+    history copies they own (block by block), and goes on to the uninterrupted result."""
+    import mpigran.io as io
+    w = world()
+    assert w.size == 2, "launch with the project's own mpiexec -n 2"
+    base = w.bcast(str(tmp_path_factory.mktemp("restart")) if w.root else None)
+    scene = sheared_layer("shear_cvbc").with_overrides(["output.checkpoint_every=500"])
+    full = _run(scene, os.path.join(base, "full"), w)
+    cut = Simulation(scene, os.path.join(base, "cut"), world=w, progress=False)
+    cut.run(until_step=full.engine.step - 700)
+    cut.close()
+    read = []
+    real = io._read_rows
+
+    def spy(group, names, keep):
+        out = real(group, names, keep)
+        read.append((names[0], out[names[0]].size, group[names[0]].shape[0]))
+        return out
+
+    monkeypatch.setattr(io, "_read_rows", spy)
+    again = Simulation(None, None, world=w, progress=False,
+                       restart=os.path.join(base, "cut", "checkpoint.h5"))
+    got = dict((k, (m, tot)) for k, m, tot in read)
+    again.run()
+    again.close()
+    n = full.n_grains
+    ok = (got["ids"][1] == n and 0 < got["ids"][0] < n and got["i"][0] < got["i"][1]
+          and int(w.int_sum([got["ids"][0]])[0]) == n)
+    problem = None
+    if w.root:
+        a = open_run(os.path.join(base, "full"))
+        b = open_run(os.path.join(base, "cut"))
+        for k in a.final:
+            if not np.array_equal(a.final[k], b.final[k]):
+                problem = f"final.{k} differs after the restart"
+    problem = w.bcast(problem)
+    assert all(w.allgather(ok)), got
+    assert problem is None, problem
