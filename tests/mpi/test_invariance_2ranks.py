@@ -30,17 +30,20 @@ def test_two_ranks_equal_one(tmp_path_factory, shear):
     scene = sheared_layer(shear)
     par = _run(scene, os.path.join(base, "par"), w)
     moved = int(w.int_sum([par.engine.domain.migrated])[0])
+    assert moved > 20, "the scene must make grains migrate"
+    problem = None
     if w.root:
         _run(scene, os.path.join(base, "ser"), self_world())
         a = open_run(os.path.join(base, "ser"))
         b = open_run(os.path.join(base, "par"))
-        assert b.attrs["ranks"] == 2
-        assert moved > 20, "the scene must make grains migrate"
-        for k in a.final:
-            assert np.array_equal(a.final[k], b.final[k]), k
-        for k in a.series:
-            assert np.array_equal(a.series[k], b.series[k], equal_nan=True), k
-    w.barrier()
+        bad = [f"final.{k}" for k in a.final if not np.array_equal(a.final[k], b.final[k])]
+        bad += [f"series.{k}" for k in a.series
+                if not np.array_equal(a.series[k], b.series[k], equal_nan=True)]
+        if b.attrs["ranks"] != 2:
+            bad.append("ranks attribute")
+        problem = ", ".join(bad) or None
+    problem = w.bcast(problem)        # both ranks fail together (no hang)
+    assert problem is None, f"two ranks differ from one in {problem}"
 
 
 @pytest.mark.mpi(min_size=2)
