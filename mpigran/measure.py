@@ -79,8 +79,8 @@ def walls_row(engine):
 def series_row(engine, world, stage_index, strain_origin, audit_origin, area):
     """One row of /series. ``strain_origin``: top-wall x displacement at the start of the
     stage; ``audit_origin``: (kinetic, elastic) energy at the start of the run, against
-    which the audit balance is drawn, and optionally the residual of the moment from
-    which it is drawn (``Simulation._start_audit``)."""
+    which the audit balance is drawn, and the residual of the moment from which it is
+    drawn (0, or what ``Simulation._start_audit`` set)."""
     w = engine.walls
     h = w.h
     (ke, el, ld, lf, lv, lo), cts = energies(engine, world)
@@ -90,8 +90,7 @@ def series_row(engine, world, stage_index, strain_origin, audit_origin, area):
            "strain": (w.state[1, K.WOFF] - strain_origin) / h, "h": h,
            "nu": area / (engine.L * h), "Z": Z, "Z_nr": znr}
     row.update(walls_row(engine))
-    ke0, el0 = audit_origin[:2]
-    r0 = audit_origin[2] if len(audit_origin) > 2 else 0.0
+    ke0, el0, r0 = audit_origin
     if not engine.audit:
         # a stage run without the audit (``[output] energy_audit``): the contact losses
         # were not accumulated

@@ -31,44 +31,33 @@ def _splitters(world, ids):
     return every[pos]
 
 
-def _order(rowset):
-    key, key2, _ = rowset
-    return np.lexsort((key2, key)) if key2 is not None else np.argsort(key, kind="stable")
+def _sorted(fields, keys):
+    """``fields`` (a dict of arrays, one row per entry) sorted by the fields ``keys``
+    (first key first)."""
+    k = [fields[name] for name in reversed(keys)]
+    o = np.lexsort(k) if len(k) > 1 else np.argsort(k[0], kind="stable")
+    return {f: a[o] for f, a in fields.items()}
 
 
 def redistribute(world, grain_ids, rowsets):
-    """``rowsets``: name -> (key, second key or None, {field: array with one row per
-    key}). Returns the same structure holding this rank's slice of the global order of
-    each set, sorted."""
+    """``rowsets``: name -> (fields, key field names): ``fields`` a dict of arrays with
+    one row per entry, sorted by those fields. Returns name -> this rank's slice of the
+    global order of that set, sorted."""
     if world.size == 1:
-        out = {}
-        for name, rs in rowsets.items():
-            o = _order(rs)
-            key, key2, fields = rs
-            out[name] = (key[o], None if key2 is None else key2[o],
-                         {f: a[o] for f, a in fields.items()})
-        return out
+        return {name: _sorted(fields, keys) for name, (fields, keys) in rowsets.items()}
     split = _splitters(world, grain_ids)
     send = [dict() for _ in range(world.size)]
-    for name, (key, key2, fields) in rowsets.items():
-        dest = np.searchsorted(split, key, side="right")
+    for name, (fields, keys) in rowsets.items():
+        dest = np.searchsorted(split, fields[keys[0]], side="right")
         order = np.argsort(dest, kind="stable")
         bounds = np.searchsorted(dest[order], np.arange(world.size + 1))
         for r in range(world.size):
             sel = order[bounds[r]:bounds[r + 1]]
-            send[r][name] = (key[sel], None if key2 is None else key2[sel],
-                             {f: a[sel] for f, a in fields.items()})
+            send[r][name] = {f: a[sel] for f, a in fields.items()}
     got = world.alltoall(send)
-    out = {}
-    for name in rowsets:
-        parts = [g[name] for g in got]
-        key = np.concatenate([p[0] for p in parts])
-        key2 = None if parts[0][1] is None else np.concatenate([p[1] for p in parts])
-        fields = {f: np.concatenate([p[2][f] for p in parts]) for f in parts[0][2]}
-        o = _order((key, key2, None))
-        out[name] = (key[o], None if key2 is None else key2[o],
-                     {f: a[o] for f, a in fields.items()})
-    return out
+    return {name: _sorted({f: np.concatenate([g[name][f] for g in got]) for f in fields},
+                          keys)
+            for name, (fields, keys) in rowsets.items()}
 
 
 def stream(world, fields):

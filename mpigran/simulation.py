@@ -75,9 +75,7 @@ class Simulation:
     def _stage_audited(self, index):
         """Whether stage ``index`` runs with the energy audit (``[output] energy_audit``;
         by default the shear stages only: a static stage skips it)."""
-        stages = self.scene.stages
-        if not stages:
-            return bool(self.scene.output.energy_audit)
+        stages = self.scene.stages       # never empty (scene validation)
         return audited(self.scene.output.energy_audit,
                        stages[min(index, len(stages) - 1)].type)
 
@@ -146,7 +144,7 @@ class Simulation:
                      "contacts do not bounce, t_col and e_n = exp(-gamma t_col / 2) do not "
                      "apply, and dt was set from the stability limit")
         (ke, el) = self._energies0()
-        self.audit_origin = (ke, el)
+        self.audit_origin = (ke, el, 0.0)
 
     MAX_OVERLAP = 0.2
 
@@ -180,15 +178,13 @@ class Simulation:
         attrs = read_checkpoint_attrs(path)
         self.scene = parse_scene(attrs["scene"], os.path.dirname(os.path.abspath(path)),
                                  check_files=False)
+        # on several ranks each reads only the grains of its strip and their histories:
+        # a restart never holds the whole system on one rank
         dom = owned = None
         if self.world.size > 1:
-            # each rank reads only the grains of its strip and their histories: a
-            # restart never holds the whole system on one rank
             dom = StripDomain(self.world, float(attrs["length"]), float(attrs["rmax"]),
                               self.scene.run.skin)
-
-            def owned(ids, C):
-                return dom.owner(C[:, K.XREF]) == dom.rank
+            owned = lambda ids, C: dom.owner(C[:, K.XREF]) == dom.rank  # noqa: E731
         arrays, attrs = read_checkpoint(path, owned)
         g = arrays["grains"]
         n = g["ids"].size
@@ -221,7 +217,9 @@ class Simulation:
         e.prm[K.P_VISC] = float(attrs["damping"])
         self.stage_index = int(attrs["stage_index"])
         self.prog = json.loads(attrs["progress"])
-        self.audit_origin = tuple(json.loads(attrs["audit_origin"]))
+        origin = json.loads(attrs["audit_origin"])
+        # (kinetic, elastic, residual origin); checkpoints before session 3 hold two
+        self.audit_origin = tuple(origin) + (0.0,) * (3 - len(origin))
         self.stage_rows = json.loads(attrs["stage_rows"])
         self.run_file = None
         if self.world.root:
@@ -251,9 +249,9 @@ class Simulation:
         e = self.engine
         e.audit = on
         if on and index > 0 and not self._stage_audited(index - 1):
-            ke0, el0 = self.audit_origin[:2]
+            ke0, el0, _ = self.audit_origin
             so = float(e.walls.state[1, K.WOFF])
-            raw = series_row(e, self.world, index, so, (ke0, el0), self.area)
+            raw = series_row(e, self.world, index, so, (ke0, el0, 0.0), self.area)
             self.audit_origin = (ke0, el0, float(raw["audit_residual"]))
 
     def measure_row(self):
@@ -278,7 +276,7 @@ class Simulation:
         an unstable integration (dt too large for the stiffest mode, or a stiff mode the
         stability estimate did not foresee) grows without bound and is caught here at
         the first output, with the numbers, before it produces garbage or a NaN."""
-        ke0, el0 = self.audit_origin[:2]
+        ke0, el0, r0 = self.audit_origin
         now = row["energy_kinetic"] + row["energy_elastic"]
         work = row["work_walls"]
         losses = 0.0
@@ -287,7 +285,7 @@ class Simulation:
             # balance, ``_start_audit``)
             losses = sum(row[k] for k in ("loss_damping", "loss_friction", "loss_viscous",
                                           "loss_opening"))
-            losses += self.audit_origin[2] if len(self.audit_origin) > 2 else 0.0
+            losses += r0
         created = now - (ke0 + el0 + work - losses)
         scale = ke0 + el0 + abs(work) + losses
         n = max(1, getattr(self, "n_grains", 1))
@@ -312,13 +310,14 @@ class Simulation:
             ids, G, C, F = saved["ids"][:n], saved["G"], saved["C"], saved["F"]
             hi, hj, hs = history_rows(saved["ids"], n, saved["pa"], saved["pb"], saved["S"],
                                       saved["wi"], saved["wk"], saved["WS"], e.walls.ids)
-        sets = {"grains": (ids, None, {"ids": ids, "G": G, "C": C, "F": F}),
-                "hist": (hi, hj, {"i": hi, "j": hj, "s": hs})}
+        sets = {"grains": ({"ids": ids, "G": G, "C": C, "F": F}, ("ids",)),
+                "hist": ({"i": hi, "j": hj, "s": hs}, ("i", "j"))}
         if contacts:
             from .measure import contact_forces
             ci, cj, fn, ft = contact_forces(e)
-            sets["contacts"] = (ci, cj, {"contact_i": ci, "contact_j": cj, "fn": fn, "ft": ft})
-        return {k: v[2] for k, v in redistribute(self.world, ids, sets).items()}
+            sets["contacts"] = ({"contact_i": ci, "contact_j": cj, "fn": fn, "ft": ft},
+                                ("contact_i", "contact_j"))
+        return redistribute(self.world, ids, sets)
 
     @staticmethod
     def _grain_fields(gr):

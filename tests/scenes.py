@@ -1,4 +1,8 @@
-"""Small scenes shared by the tests (fast: a few seconds each)."""
+"""Small scenes shared by the tests (fast: a few seconds each), and the comparison of
+two runs."""
+import numpy as np
+
+from mpigran.io import open_run
 from mpigran.scene import parse_scene
 
 
@@ -55,3 +59,13 @@ type = "compact"
 def write_scene(path, scene):
     path.write_text(scene.to_toml())
     return path
+
+
+def assert_same_run(a, b, label=""):
+    """Every /final array and every /series of run directories a and b bitwise equal
+    (NaN equal to NaN: the audit columns of unaudited stages)."""
+    ra, rb = open_run(a), open_run(b)
+    for k in ra.final:
+        assert np.array_equal(ra.final[k], rb.final[k]), (label, k)
+    for k in ra.series:
+        assert np.array_equal(ra.series[k], rb.series[k], equal_nan=True), (label, k)

@@ -4,13 +4,12 @@ import os
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 
 from mpigran.io import open_run
 from mpigran.simulation import Simulation
 from mpigran.domain import self_world
-from scenes import sheared_layer, write_scene
+from scenes import assert_same_run, sheared_layer, write_scene
 
 MPIEXEC = os.path.join(os.path.dirname(sys.executable), "mpiexec")
 
@@ -30,13 +29,9 @@ def test_three_and_four_ranks_equal_one(tmp_path, shear):
     sim = Simulation(scene, tmp_path / "ser", world=self_world(), progress=False)
     sim.run()
     sim.close()
-    a = open_run(tmp_path / "ser")
     for n in (3, 4):
         r = run_mpi(n, sp, tmp_path / f"p{n}")
         assert r.returncode == 0, r.stderr
         b = open_run(tmp_path / f"p{n}")
         assert b.attrs["ranks"] == n, "mpiexec must be MPICH's, not another MPI's"
-        for k in a.final:
-            assert np.array_equal(a.final[k], b.final[k]), (n, k)
-        for k in a.series:
-            assert np.array_equal(a.series[k], b.series[k], equal_nan=True), (n, k)
+        assert_same_run(tmp_path / "ser", tmp_path / f"p{n}", f"{n} ranks")

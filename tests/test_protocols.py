@@ -12,7 +12,7 @@ from mpigran.io import open_run
 from mpigran.kernels import layout as K
 from mpigran.simulation import Simulation
 
-from scenes import compacted_layer
+from scenes import assert_same_run, compacted_layer
 
 
 def static_scene(nu, mu, extra_stages="", n_side=12):
@@ -110,14 +110,6 @@ steps = 40000
     assert r["h_std"] < 0.05 * r["h_mean"]
 
 
-def _equal_runs(a, b):
-    ra, rb = open_run(a), open_run(b)
-    for k in ra.final:
-        assert np.array_equal(ra.final[k], rb.final[k]), k
-    for k in ra.series:
-        assert np.array_equal(ra.series[k], rb.series[k], equal_nan=True), k
-
-
 RAMP_N = 1e-6
 
 
@@ -165,7 +157,7 @@ def test_cfbc_ramp_starts_at_the_grains_stress_and_ends_at_N(tmp_path):
     assert sim.run()
     sim.close()
     assert sim.engine.walls.state[1, K.WNSTRESS] == RAMP_N
-    _equal_runs(tmp_path / "full", cut)
+    assert_same_run(tmp_path / "full", cut)
 
 
 def _audit(tmp_path, dt, mu):
@@ -217,7 +209,7 @@ def test_restart_is_bitwise_on_one_rank(tmp_path):
                       restart=str(tmp_path / "cut" / "checkpoint.h5"))
     assert sim2.run()
     sim2.close()
-    _equal_runs(tmp_path / "full", tmp_path / "cut")
+    assert_same_run(tmp_path / "full", tmp_path / "cut")
 
 
 MPIEXEC = os.path.join(os.path.dirname(sys.executable), "mpiexec")
@@ -233,7 +225,7 @@ def test_restart_on_two_ranks_equals_uninterrupted(tmp_path):
                         "--restart", str(tmp_path / "cut" / "checkpoint.h5"), "--quiet"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
-    _equal_runs(tmp_path / "full", tmp_path / "cut")
+    assert_same_run(tmp_path / "full", tmp_path / "cut")
 
 
 def test_bad_scene_one_line_error_and_nothing_written(tmp_path):

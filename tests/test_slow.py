@@ -17,7 +17,7 @@ import pytest
 
 from mpigran.io import open_run
 
-from scenes import sheared_layer, write_scene
+from scenes import assert_same_run, sheared_layer, write_scene
 
 pytestmark = pytest.mark.slow
 MPIEXEC = os.path.join(os.path.dirname(sys.executable), "mpiexec")
@@ -27,14 +27,6 @@ def _job(args, **kw):
     return subprocess.Popen([MPIEXEC, "-n", "2", sys.executable, "-m", "mpigran", "run"]
                             + args + ["--quiet"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True, **kw)
-
-
-def _equal(a, b):
-    ra, rb = open_run(a), open_run(b)
-    for k in ra.final:
-        assert np.array_equal(ra.final[k], rb.final[k]), k
-    for k in ra.series:
-        assert np.array_equal(ra.series[k], rb.series[k], equal_nan=True), k
 
 
 def _ranks(out):
@@ -68,7 +60,7 @@ def test_killed_two_rank_job_restarts_to_the_uninterrupted_result(tmp_path, sig,
     assert at < int(open_run(full).series["step"][-1]), "the kill came after the end"
     r = _job(["--restart", str(cut / "checkpoint.h5")])
     assert r.wait(timeout=900) == 0, r.stderr.read()
-    _equal(full, cut)
+    assert_same_run(full, cut)
 
 
 def test_soak_dense_cfbc_two_ranks(tmp_path):
