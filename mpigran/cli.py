@@ -30,10 +30,12 @@ def _parser():
     b.add_argument("--warmup", type=int, default=50)
     b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     b.add_argument("--json", action="store_true", help="print one JSON object")
-    e = sub.add_parser("export", help="write a run's snapshots for OVITO")
+    e = sub.add_parser("export", help="write a run's snapshots for OVITO, or its final "
+                                      "state as a LAMMPS data file")
     e.add_argument("dir")
-    e.add_argument("--format", choices=("xyz", "lammps-dump"), default="xyz")
-    e.add_argument("--out", help="output file (default DIR/traj.xyz or DIR/traj.dump)")
+    e.add_argument("--format", choices=("xyz", "lammps-dump", "lammps-data"), default="xyz")
+    e.add_argument("--out", help="output file (default DIR/traj.xyz, DIR/traj.dump or "
+                                 "DIR/final.data)")
     rep = sub.add_parser("report", help="figures and tables from run directories")
     rep.add_argument("dirs", nargs="+")
     rep.add_argument("--out", default="report")
@@ -105,11 +107,37 @@ def cmd_export(args):
         if run.final:
             yield int(run.series["step"][-1]), length, ylo, yhi, run.final
 
+    if args.format == "lammps-data":
+        return _export_lammps_data(args, run)
     ext = "xyz" if args.format == "xyz" else "dump"
     out = args.out or os.path.join(args.dir, f"traj.{ext}")
     writer = write_xyz if args.format == "xyz" else write_lammps_dump
     n = writer(out, frames())
     print(f"wrote {n} frames to {out}")
+    return 0
+
+
+def _export_lammps_data(args, run):
+    """The final state (free grains and both walls, with velocities) as a LAMMPS data
+    file that ``[init] lammps_data`` and LAMMPS's read_data both read."""
+    from .io import write_lammps_data
+    from .kernels import layout as K
+    from .scene import parse_scene
+    from .state import grain_masses
+    if not run.final:
+        raise UserError(f"{args.dir}: the run has no /final (did it finish?)")
+    scene = parse_scene(run.scene_text, args.dir, check_files=False)
+    w = run.walls
+    side = w["side"]
+    walls = {"id": w["id"], "x": w["x"], "y": w["y"], "side": side,
+             "vx": w["state"][side, K.WVX], "vy": w["state"][side, K.WVY]}
+    f = run.final
+    masses = grain_masses(f["radius"], scene.grains.mass, scene.grains.mass_model)
+    out = args.out or os.path.join(args.dir, "final.data")
+    n = write_lammps_data(out, f, walls, float(w["length"][0]), scene.walls.grain_diameter,
+                          masses, scene.grains.mass,
+                          title=f"mpigran {scene.name}: final state of {args.dir}")
+    print(f"wrote {n} atoms to {out}")
     return 0
 
 

@@ -831,3 +831,50 @@ def write_lammps_dump(path, frames) -> int:
                 np.savetxt(f, np.column_stack(cols), fmt=fmt)
             count += 1
     return count
+
+
+def write_lammps_data(path, free, walls, length, wall_diameter, masses, wall_mass=1.0,
+                      title="mpigran state") -> int:
+    """A LAMMPS ``atom_style sphere`` data file of one state, with a Velocities section:
+    free grains type 1, bottom wall grains type 2, top wall grains type 3 (the types
+    ``[init] lammps_data`` reads back with free_types = [1], bottom_wall_types = [2],
+    top_wall_types = [3]).
+
+    ``free``: /final arrays (id, x, y, vx, vy, radius, optional omega); ``walls``: arrays
+    id, x, y, vx, vy and side (0 bottom, 1 top) of the wall grains. The density column
+    is mass / (pi r^2), the 2D rule of LAMMPS's read_data. The y bounds leave the top
+    wall room to rise by a quarter of the gap. Returns the number of atoms written.
+    """
+    n, a = _frame_arrays("final", free)
+    side = np.asarray(walls["side"], np.int64)
+    nw = side.size
+    if nw == 0 or not ((side == 0).any() and (side == 1).any()):
+        raise ValueError("a LAMMPS data file needs grains of both walls")
+    wr = 0.5 * float(wall_diameter)
+    ids = np.concatenate([a["id"], np.asarray(walls["id"], np.int64)])
+    if np.unique(ids).size != ids.size:
+        raise ValueError("free grains and wall grains share ids")
+    types = np.concatenate([np.ones(n, np.int64), 2 + side])
+    radius = np.concatenate([a["radius"], np.full(nw, wr)])
+    mass = np.concatenate([np.broadcast_to(np.asarray(masses, float), (n,)),
+                           np.full(nw, float(wall_mass))])
+    col = {k: np.concatenate([a[k], np.asarray(walls[k], float)])
+           for k in ("x", "y", "vx", "vy")}
+    omega = np.concatenate([a.get("omega", np.zeros(n)), np.zeros(nw)])
+    wy = np.asarray(walls["y"], float)
+    ybot, ytop = float(wy[side == 0].min()), float(wy[side == 1].max())
+    ylo, yhi = ybot - 2.0 * wr, ytop + 2.0 * wr + 0.25 * (ytop - ybot)
+    order = np.argsort(ids, kind="stable")
+    zeros = np.zeros(ids.size)
+    with _open_out(path) as f:
+        f.write(f"{title}\n\n{ids.size} atoms\n3 atom types\n\n"
+                f"0 {float(length)!r} xlo xhi\n{ylo!r} {yhi!r} ylo yhi\n-0.5 0.5 zlo zhi\n\n"
+                "Atoms # sphere\n\n")
+        np.savetxt(f, np.column_stack([ids, types, 2.0 * radius, mass / (np.pi * radius**2),
+                                       col["x"], col["y"], zeros])[order],
+                   fmt=["%d", "%d"] + ["%.17g"] * 5)
+        f.write("\nVelocities\n\n")
+        np.savetxt(f, np.column_stack([ids, col["vx"], col["vy"], zeros, zeros, zeros,
+                                       omega])[order],
+                   fmt=["%d"] + ["%.17g"] * 6)
+    return int(ids.size)

@@ -42,7 +42,11 @@ class Stage:
 
     def before_chunk(self, sim, prog):
         """Called before each run of steps (chunks never cross a multiple of
-        series_every)."""
+        series_every, nor one of ``chunk_limit``)."""
+
+    def chunk_limit(self, sim, prog):
+        """At most this many steps in the next chunk (None: no limit of the stage's)."""
+        return None
 
     def finished(self, sim, prog):
         return self.remaining(sim, prog) <= 0
@@ -196,16 +200,31 @@ class Shear(Stage):
     def resume(self, sim, prog):
         sim.engine.set_damping(0.0)
 
+    RAMP_BLOCKS = 200
+
+    def _ramp_block(self, prog):
+        n0, step0, nramp = prog["ramp"]
+        return step0, nramp, max(1, nramp // self.RAMP_BLOCKS)
+
+    def chunk_limit(self, sim, prog):
+        """During the ramp, chunks end on the ramp's own grid of steps."""
+        if "ramp" not in prog:
+            return None
+        step0, nramp, b = self._ramp_block(prog)
+        k = sim.engine.step - step0
+        return None if k >= nramp else b - k % b
+
     def before_chunk(self, sim, prog):
         """The CFBC ramp: the applied stress goes geometrically from the grains' stress
-        at the start to N over ramp_time, held constant over each series_every block of
-        steps (so that a restart applies the same stress at every step)."""
+        at the start to N over ramp_time, in RAMP_BLOCKS steps of equal length that
+        depend on the step alone (not on the output intervals), so that a restart
+        applies the same stress at every step."""
         if "ramp" not in prog:
             return
-        n0, step0, nramp = prog["ramp"]
-        every = sim.scene.output.series_every
-        block = (sim.engine.step // every) * every
-        f = min(max((block - step0) / nramp, 0.0), 1.0)
+        n0 = prog["ramp"][0]
+        step0, nramp, b = self._ramp_block(prog)
+        k = max(sim.engine.step - step0, 0)
+        f = min((k // b) * b / nramp, 1.0)
         n = self.spec.normal_stress
         sim.engine.walls.state[1, K.WNSTRESS] = n0 * (n / n0) ** f if f < 1.0 else n
 

@@ -432,6 +432,9 @@ class Simulation:
         e = self.engine
         out = self.scene.output
         n = stage.remaining(self, self.prog)
+        cap = stage.chunk_limit(self, self.prog)
+        if cap is not None:
+            n = min(n, cap)
         for every in (out.series_every, out.snapshot_every, out.checkpoint_every):
             if every:
                 n = min(n, every - e.step % every)

@@ -67,6 +67,46 @@ def test_export_xyz_and_dump(tmp_path):
         assert text.count("64\n") >= 2 or text.count("ITEM: NUMBER OF ATOMS\n64") >= 2
 
 
+def test_export_lammps_data_round_trip(tmp_path):
+    """``export --format lammps-data`` writes the final state (free grains type 1, bottom
+    wall 2, top wall 3, with velocities) so that ``[init] lammps_data`` reads back every
+    position, velocity, spin and radius bitwise (17 significant digits) and rebuilds the
+    same box: the way to hand one state to LAMMPS and mpigran alike."""
+    from mpigran.io import read_lammps_data
+    from mpigran.system import build_system
+    run = mpigran.run(SCENE, tmp_path / "r")
+    r = subprocess.run([sys.executable, "-m", "mpigran", "export", str(tmp_path / "r"),
+                        "--format", "lammps-data"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    data = tmp_path / "r" / "final.data"
+    d = read_lammps_data(data)
+    fin, w = run.final, run.walls
+    free = d["type"] == 1
+    assert np.array_equal(d["id"][free], fin["id"])
+    for k in ("x", "y", "vx", "vy", "omega", "radius"):
+        assert np.array_equal(d[k][free], fin[k]), k
+    for t, side in ((2, 0), (3, 1)):
+        m = d["type"] == t
+        order = np.argsort(w["id"][w["side"] == side])
+        assert np.array_equal(d["id"][m], w["id"][w["side"] == side][order])
+        assert np.array_equal(d["x"][m], w["x"][w["side"] == side][order])
+        assert np.all(d["y"][m] == w["y"][w["side"] == side][0])
+        assert np.all(d["radius"][m] == 0.5)
+    assert d["xhi"] - d["xlo"] == w["length"][0]
+    again = mpigran.parse_scene(f"""name = "again"
+[init]
+lammps_data = "{data}"
+free_types = [1]
+bottom_wall_types = [2]
+top_wall_types = [3]
+[[stages]]
+type = "relax"
+""", ".")
+    sysm = build_system(again)
+    first = mpigran.parse_scene(SCENE, ".")
+    assert sysm.length == w["length"][0] and sysm.dt == build_system(first).dt
+
+
 AUDIT_SERIES = ("loss_damping", "loss_friction", "loss_opening", "audit_residual")
 
 

@@ -160,6 +160,24 @@ def test_cfbc_ramp_starts_at_the_grains_stress_and_ends_at_N(tmp_path):
     assert_same_run(tmp_path / "full", cut)
 
 
+def test_cfbc_ramp_does_not_depend_on_the_output_interval(tmp_path):
+    """The ramp's applied stress is a function of the step alone (RAMP_BLOCKS equal steps
+    over ramp_time), not of series_every: a ramp of 500 time units (~10^4 steps) with rows
+    every 100 and every 5000 steps gives bitwise the same layer (the relax, which decides
+    at output steps, runs to its 20000-step limit in both). Held over 5000-step output blocks instead,
+    the stress fell from the grains' ~1e-3 to N in two jumps."""
+    scene = ramp_scene().with_overrides(["stages.2.ramp_time=500.0", "stages.2.time=600.0",
+                                         "output.checkpoint_every=0",
+                                         "stages.1.ke_threshold=1e-300"])
+    run(scene, tmp_path / "fine")
+    run(scene.with_overrides(["output.series_every=5000"]), tmp_path / "coarse")
+    fine, coarse = open_run(tmp_path / "fine"), open_run(tmp_path / "coarse")
+    for k in fine.final:
+        assert np.array_equal(fine.final[k], coarse.final[k]), k
+    h = fine.series["h"][fine.series["stage"] == 2]
+    assert h.max() < 1.1 * h[0]
+
+
 def _audit(tmp_path, dt, mu):
     scene = static_scene(0.84, mu, """
 [[stages]]
