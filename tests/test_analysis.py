@@ -3,6 +3,7 @@ processes, and a tiny static sweep goes through ``report`` end to end."""
 import importlib.util
 import math
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -193,3 +194,28 @@ def test_cfbc_points_average_runs_per_stress():
     assert p[1]["nu_spread"] == pytest.approx(0.002)
     assert p[1]["Z_mean"] == pytest.approx(3.0)
     assert p[1]["steady"] and not p[0]["steady"] and np.isnan(p[0]["nu_spread"])
+
+
+def test_sweep_point_lock(tmp_path):
+    """Two drivers on one sweep directory: a point whose driver.lock names a live process
+    of this host is skipped, not run a second time; a lock left by a process that is
+    gone is taken over and the point runs; the lock is released after the run."""
+    import socket
+    sweep = _sweep_module()
+    finished = sys.modules["sweeplib"].finished
+    pts = sweep.points({"nu": (0.80,), "mu": (0.0,), "n_side": (6,), "seeds": (1,)})
+    root = tmp_path / "sweep"
+    out = pts[0].out(str(root))
+    os.makedirs(out)
+    lock = os.path.join(out, "driver.lock")
+    host = socket.gethostname()
+    with open(lock, "w") as f:
+        f.write(f"{host} {os.getppid()}")          # alive: the process that ran pytest
+    ran, _, failed = sweep.run_points(pts, str(root), in_process=True, log=lambda m: None)
+    assert not failed and not finished(out, pts[0].done)
+    assert os.path.isfile(lock)
+    with open(lock, "w") as f:
+        f.write(f"{host} 999999999")                 # above any pid_max: no such process
+    ran, _, failed = sweep.run_points(pts, str(root), in_process=True, log=lambda m: None)
+    assert not failed and ran == [pts[0].name] and finished(out, pts[0].done)
+    assert not os.path.exists(lock)

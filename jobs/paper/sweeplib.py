@@ -4,14 +4,18 @@ checkpoint, then call ``mpigran.analysis.report``.
 
 A point is finished when its run.h5 holds the result group of its last stage
 (``/results/<i>_<type>``), so a killed sweep restarted with the same command redoes only
-what is missing. Each run is serial (one rank); the pool runs ``--workers`` of them at
+what is missing. A point being run holds ``driver.lock`` (host and pid) in its
+directory, so two drivers on one sweep directory never run the same point at once; a
+lock whose process is gone (same host) is taken over. Each run is serial (one rank); the pool runs ``--workers`` of them at
 once as separate processes (``python -m mpigran run ... --quiet``), which inherit the
 driver's niceness: start a sweep with ``nice -n 19`` on a shared machine.
 """
 from __future__ import annotations
 
 import argparse
+import errno
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -74,10 +78,65 @@ def run_in_process(point, root):
         sim.close()
 
 
+LOCK = "driver.lock"
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except OSError as e:
+        return e.errno == errno.EPERM
+    return True
+
+
+def claim(out):
+    """Take out/driver.lock; False if a live driver holds it. A lock left by a process
+    of this host that is gone is taken over; one of another host is respected."""
+    path = os.path.join(out, LOCK)
+    me = f"{socket.gethostname()} {os.getpid()}"
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                host, pid = open(path).read().split()
+                pid = int(pid)
+            except (OSError, ValueError):
+                host, pid = socket.gethostname(), -1     # unreadable: treat as stale
+            if host != socket.gethostname() or (pid > 0 and _alive(pid)):
+                return False
+            try:
+                os.unlink(path)
+            except FileNotFoundError:
+                pass
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(me)
+        return True
+    return False
+
+
+def release(out):
+    try:
+        os.unlink(os.path.join(out, LOCK))
+    except FileNotFoundError:
+        pass
+
+
 def _run_one(point, root, in_process):
-    t0 = time.monotonic()
     out = point.out(root)
     os.makedirs(out, exist_ok=True)
+    if not claim(out):
+        return point, "running in another driver, skipped", 0.0
+    try:
+        return _run_claimed(point, root, in_process)
+    finally:
+        release(out)
+
+
+def _run_claimed(point, root, in_process):
+    t0 = time.monotonic()
+    out = point.out(root)
     # the to-do list is made once: another driver on the same directory may have
     # finished this point since
     if finished(out, point.done):
