@@ -127,14 +127,19 @@ def shear_params(data, mu, v, n, strain):
     return float(dt), steps, float(ramp)
 
 
+def _mpigran_done(out):
+    from mpigran.io import InputError, open_run
+    if not os.path.isfile(os.path.join(out, "run.h5")):
+        return False
+    try:
+        return any(k.endswith("_shear_cfbc") for k in open_run(out).results)
+    except (InputError, OSError):
+        return False
+
+
 def run_mpigran(out, data, mu, v, n, strain, dt, ramp):
-    from mpigran.io import open_run
-    if os.path.isfile(os.path.join(out, "run.h5")):
-        try:
-            if any(k.endswith("_shear_cfbc") for k in open_run(out).results):
-                return out
-        except Exception:
-            pass
+    if _mpigran_done(out):
+        return out
     ckpt = os.path.join(out, "checkpoint.h5")
     if os.path.isfile(ckpt):
         mpigran("run", "--restart", ckpt, "--quiet")
@@ -149,9 +154,14 @@ def run_mpigran(out, data, mu, v, n, strain, dt, ramp):
     return out
 
 
-def run_lammps(out, data, mu, v, n, dt, steps, ramp, lmp="lmp"):
+def _lammps_done(out):
+    """The shear run finished: its log has the loop times of the `run 0` and of the run."""
     log = os.path.join(out, "log.lammps")
-    if os.path.isfile(log) and "Total wall time" in open(log).read():
+    return os.path.isfile(log) and open(log).read().count("Loop time of") >= 2
+
+
+def run_lammps(out, data, mu, v, n, dt, steps, ramp, lmp="lmp"):
+    if _lammps_done(out):
         return out
     os.makedirs(out, exist_ok=True)
     sh([lmp, "-in", os.path.join(HERE, "in.cfbc"), "-var", "data", os.path.abspath(data),
@@ -249,13 +259,11 @@ def main(argv=None):
     rows = {}
     for d in sorted(os.listdir(root)):
         m = re.fullmatch(r"lammps_mu([\d.e-]+)_v([\d.e-]+)_N([\d.e-]+)_s(\d+)", d)
-        if not m or not os.path.isdir(os.path.join(root, "mpigran_" + d[7:])):
+        mp = os.path.join(root, "mpigran_" + d[7:])
+        # only pairs whose two runs have finished (another invocation may be running)
+        if not m or not _lammps_done(os.path.join(root, d)) or not _mpigran_done(mp):
             continue
-        try:
-            pair = (steady(mpigran_series(os.path.join(root, "mpigran_" + d[7:]))),
-                    steady(lammps_series(os.path.join(root, d))))
-        except (OSError, IndexError, KeyError, ValueError):
-            continue      # a run not finished yet (another invocation's points)
+        pair = (steady(mpigran_series(mp)), steady(lammps_series(os.path.join(root, d))))
         rows[(float(m.group(1)), float(m.group(3)), int(m.group(4)))] = pair
     txt = table(rows)
     with open(os.path.join(root, "crosscheck.md"), "w") as f:
