@@ -968,7 +968,8 @@ def fig_static(rows, fits, out_dir, notes):
         ax.set_xlabel("solid fraction nu")
         ax.set_title(t, fontsize=10)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right" if ax in (axZ, axA) else "upper left")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, loc="lower right" if ax in (axZ, axA) else "upper left")
     for ax in (axZ, axA):
         ax.text(0.01, 0.98, "dotted: the paper's nu_c", transform=ax.transAxes, ha="left",
                 va="top", fontsize=7, color="0.3")

@@ -112,9 +112,20 @@ def cmd_export(args):
     ext = "xyz" if args.format == "xyz" else "dump"
     out = args.out or os.path.join(args.dir, f"traj.{ext}")
     writer = write_xyz if args.format == "xyz" else write_lammps_dump
-    n = writer(out, frames())
+    n = _writing(out, writer, out, frames())
     print(f"wrote {n} frames to {out}")
     return 0
+
+
+def _writing(out, writer, *args, **kw):
+    """Run an export writer; an output path that cannot be written is a one-line error
+    (and a file left half-written by a failure is removed)."""
+    try:
+        return writer(*args, **kw)
+    except OSError as e:
+        if os.path.isfile(out):
+            os.unlink(out)
+        raise UserError(f"{out}: cannot write ({e.strerror or e})") from None
 
 
 def _export_lammps_data(args, run):
@@ -134,16 +145,19 @@ def _export_lammps_data(args, run):
     f = run.final
     masses = grain_masses(f["radius"], scene.grains.mass, scene.grains.mass_model)
     out = args.out or os.path.join(args.dir, "final.data")
-    n = write_lammps_data(out, f, walls, float(w["length"][0]), scene.walls.grain_diameter,
-                          masses, scene.grains.mass,
-                          title=f"mpigran {scene.name}: final state of {args.dir}")
+    n = _writing(out, write_lammps_data, out, f, walls, float(w["length"][0]),
+                 scene.walls.grain_diameter, masses, scene.grains.mass,
+                 title=f"mpigran {scene.name}: final state of {args.dir}")
     print(f"wrote {n} atoms to {out}")
     return 0
 
 
 def cmd_report(args):
     from .analysis import report
-    report(args.dirs, args.out)
+    try:
+        report(args.dirs, args.out)
+    except OSError as e:
+        raise UserError(f"{e.filename or args.out}: {e.strerror or e}") from None
     return 0
 
 

@@ -147,3 +147,22 @@ def test_energy_audit_off_changes_no_trajectory(tmp_path):
     full = s["audit_residual"][-1] - s["audit_residual"][first - 1]
     part = shear.series["audit_residual"][-1]
     assert abs(part - full) < 1e-9 * scale[-1], (part, full)
+
+
+def test_export_and_report_to_an_unwritable_place(tmp_path):
+    """An output path that cannot be written is one line naming it, exit 2, no traceback
+    and no file left behind."""
+    mpigran.run(SCENE, tmp_path / "r")
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    for cmd in (["export", str(tmp_path / "r"), "--format", "lammps-data", "--out",
+                 str(blocker / "x.data")],
+                ["export", str(tmp_path / "r"), "--format", "xyz", "--out",
+                 str(blocker / "x.xyz")],
+                ["report", str(tmp_path / "r"), "--out", str(blocker / "rep")]):
+        r = subprocess.run([sys.executable, "-m", "mpigran", *cmd], capture_output=True,
+                           text=True)
+        assert r.returncode == 2, r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and str(blocker) in lines[0] and "Traceback" not in r.stderr
+    assert blocker.read_text() == ""
