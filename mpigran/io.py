@@ -8,6 +8,7 @@ gathering is the caller's business.
 from __future__ import annotations
 
 import gzip
+import json
 import os
 from functools import cached_property
 from pathlib import Path
@@ -833,12 +834,23 @@ def write_lammps_dump(path, frames) -> int:
     return count
 
 
+DATA_TYPES = {"free_types": 1, "bottom_wall_types": 2, "top_wall_types": 3}
+
+
+def lammps_data_init(path, soft_start=False) -> str:
+    """The ``[init]`` table of a scene that starts from a file of ``write_lammps_data``."""
+    lines = ["[init]", f"lammps_data = {json.dumps(str(path))}"]   # a TOML basic string
+    lines += [f"{k} = [{t}]" for k, t in DATA_TYPES.items()]
+    if soft_start:
+        lines.append("soft_start = true")
+    return "\n".join(lines) + "\n"
+
+
 def write_lammps_data(path, free, walls, length, wall_diameter, masses, wall_mass=1.0,
                       title="mpigran state") -> int:
     """A LAMMPS ``atom_style sphere`` data file of one state, with a Velocities section:
-    free grains type 1, bottom wall grains type 2, top wall grains type 3 (the types
-    ``[init] lammps_data`` reads back with free_types = [1], bottom_wall_types = [2],
-    top_wall_types = [3]).
+    free grains type 1, bottom wall grains type 2, top wall grains type 3 (DATA_TYPES;
+    ``lammps_data_init`` gives the ``[init]`` table that reads them back).
 
     ``free``: /final arrays (id, x, y, vx, vy, radius, optional omega); ``walls``: arrays
     id, x, y, vx, vy and side (0 bottom, 1 top) of the wall grains. The density column
@@ -854,7 +866,9 @@ def write_lammps_data(path, free, walls, length, wall_diameter, masses, wall_mas
     ids = np.concatenate([a["id"], np.asarray(walls["id"], np.int64)])
     if np.unique(ids).size != ids.size:
         raise ValueError("free grains and wall grains share ids")
-    types = np.concatenate([np.ones(n, np.int64), 2 + side])
+    types = np.concatenate([np.full(n, DATA_TYPES["free_types"], np.int64),
+                            np.where(side == 0, DATA_TYPES["bottom_wall_types"],
+                                     DATA_TYPES["top_wall_types"])])
     radius = np.concatenate([a["radius"], np.full(nw, wr)])
     mass = np.concatenate([np.broadcast_to(np.asarray(masses, float), (n,)),
                            np.full(nw, float(wall_mass))])

@@ -72,7 +72,7 @@ def test_export_lammps_data_round_trip(tmp_path):
     wall 2, top wall 3, with velocities) so that ``[init] lammps_data`` reads back every
     position, velocity, spin and radius bitwise (17 significant digits) and rebuilds the
     same box: the way to hand one state to LAMMPS and mpigran alike."""
-    from mpigran.io import read_lammps_data
+    from mpigran.io import lammps_data_init, read_lammps_data
     from mpigran.system import build_system
     run = mpigran.run(SCENE, tmp_path / "r")
     r = subprocess.run([sys.executable, "-m", "mpigran", "export", str(tmp_path / "r"),
@@ -94,11 +94,7 @@ def test_export_lammps_data_round_trip(tmp_path):
         assert np.all(d["radius"][m] == 0.5)
     assert d["xhi"] - d["xlo"] == w["length"][0]
     again = mpigran.parse_scene(f"""name = "again"
-[init]
-lammps_data = "{data}"
-free_types = [1]
-bottom_wall_types = [2]
-top_wall_types = [3]
+{lammps_data_init(data)}
 [[stages]]
 type = "relax"
 """, ".")

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 import mpigran
+from mpigran.io import lammps_data_init
 from mpigran.system import build_system
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -56,12 +57,7 @@ type = "relax"
 def _both(tmp_path, mu, steps, every):
     data = _prepared(tmp_path, mu)
     scene = f"""name = "from_data"
-[init]
-lammps_data = "{data}"
-free_types = [1]
-bottom_wall_types = [2]
-top_wall_types = [3]
-soft_start = true
+{lammps_data_init(data, soft_start=True)}
 [contact]
 mu = {mu}
 [run]

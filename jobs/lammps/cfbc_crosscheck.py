@@ -31,6 +31,8 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 
 import numpy as np
 
+from mpigran.io import lammps_data_init
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 # the paper job's CFBC protocol (jobs/paper/sweep_cfbc.py): relaxed at nu = 0.84, the
@@ -48,14 +50,10 @@ type = "compact"
 [[stages]]
 type = "relax"
 """
+# soft_start: the relaxed layer at nu = 0.84 has overlaps of small grains above the
+# 20% guard
 SHEAR = """name = "{name}"
-[init]
-lammps_data = "{data}"
-free_types = [1]
-bottom_wall_types = [2]
-top_wall_types = [3]
-# the relaxed layer at nu = 0.84 has overlaps of small grains above the 20% guard
-soft_start = true
+{init}
 [contact]
 mu = {mu}
 [run]
@@ -115,8 +113,9 @@ def shear_params(data, mu, v, n, strain):
     from mpigran.io import read_lammps_data
     from mpigran.scene import parse_scene
     from mpigran.system import build_system
-    text = SHEAR.format(name="probe", data=data, mu=mu, dt=1.0, skin=SKIN, every=EVERY,
-                        N=n, v=v, strain=strain, ramp=1.0).replace("dt = 1.0", 'dt = "auto"')
+    text = SHEAR.format(name="probe", init=lammps_data_init(data, soft_start=True), mu=mu,
+                        dt=1.0, skin=SKIN, every=EVERY, N=n, v=v, strain=strain,
+                        ramp=1.0).replace("dt = 1.0", 'dt = "auto"')
     dt = build_system(parse_scene(text, ".")).dt
     d = read_lammps_data(data)
     wall = d["type"] >= 2
@@ -146,8 +145,9 @@ def run_mpigran(out, data, mu, v, n, strain, dt, ramp):
         return out
     scene = out + ".toml"
     with open(scene, "w") as f:
-        f.write(SHEAR.format(name=os.path.basename(out), data=data, mu=mu, dt=dt, skin=SKIN,
-                             every=EVERY, N=n, v=v, strain=strain, ramp=ramp))
+        f.write(SHEAR.format(name=os.path.basename(out),
+                             init=lammps_data_init(data, soft_start=True), mu=mu, dt=dt,
+                             skin=SKIN, every=EVERY, N=n, v=v, strain=strain, ramp=ramp))
     if os.path.isdir(out):
         shutil.rmtree(out)
     mpigran("run", scene, "--out", out, "--quiet")
