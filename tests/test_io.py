@@ -301,13 +301,14 @@ def test_failed_checkpoint_write_keeps_old_one(tmp_path, monkeypatch):
     io.write_checkpoint(path, old_arrays, old_attrs)
     new_arrays, new_attrs = _state(2)
 
-    real = io._write_arrays
+    from mpigran.io import checkpoint as ckio
+    real = ckio._write_arrays
 
     def crash_midway(group, arrays):
         real(group, {"grains": arrays["grains"]})
         raise RuntimeError("simulated crash")
 
-    monkeypatch.setattr(io, "_write_arrays", crash_midway)
+    monkeypatch.setattr(ckio, "_write_arrays", crash_midway)
     with pytest.raises(RuntimeError):
         io.write_checkpoint(path, new_arrays, new_attrs)
     monkeypatch.undo()
@@ -315,7 +316,7 @@ def test_failed_checkpoint_write_keeps_old_one(tmp_path, monkeypatch):
     def crash_replace(src, dst):
         raise OSError("simulated crash before rename")
 
-    monkeypatch.setattr(io.os, "replace", crash_replace)
+    monkeypatch.setattr(ckio.os, "replace", crash_replace)
     with pytest.raises(OSError):
         io.write_checkpoint(path, new_arrays, new_attrs)
     monkeypatch.undo()

@@ -93,7 +93,7 @@ def test_output_never_gathers_the_system_on_one_rank(tmp_path_factory, monkeypat
 def test_restart_reads_only_each_ranks_share(tmp_path_factory, monkeypatch):
     """A restart on several ranks reads, on each, only the grains of its strip and the
     history copies they own (block by block), and goes on to the uninterrupted result."""
-    import mpigran.io as io
+    from mpigran.io import checkpoint as ckio
     w = world()
     assert w.size == 2, "launch with the project's own mpiexec -n 2"
     base = w.bcast(str(tmp_path_factory.mktemp("restart")) if w.root else None)
@@ -103,14 +103,14 @@ def test_restart_reads_only_each_ranks_share(tmp_path_factory, monkeypatch):
     cut.run(until_step=full.engine.step - 700)
     cut.close()
     read = []
-    real = io._read_rows
+    real = ckio._read_rows
 
     def spy(group, names, keep):
         out = real(group, names, keep)
         read.append((names[0], out[names[0]].size, group[names[0]].shape[0]))
         return out
 
-    monkeypatch.setattr(io, "_read_rows", spy)
+    monkeypatch.setattr(ckio, "_read_rows", spy)
     again = Simulation(None, None, world=w, progress=False,
                        restart=os.path.join(base, "cut", "checkpoint.h5"))
     got = dict((k, (m, tot)) for k, m, tot in read)

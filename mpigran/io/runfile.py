@@ -1,0 +1,267 @@
+"""run.h5 (SPEC section 5): the writer rank 0 appends to, and the read-only view
+``open_run`` gives notebooks."""
+
+from __future__ import annotations
+
+import os
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .h5 import h5py, _read_arrays, _read_attrs, _replace_group
+
+
+def _snapshot_name(step):
+    step = int(step)
+    if step < 0:
+        raise ValueError(f"snapshot step must be >= 0, got {step}")
+    return f"{step:010d}"
+
+
+class RunFile:
+    """Writer of run.h5 (SPEC section 5).
+
+    Series rows are buffered in memory and written in blocks, because resizing every
+    series dataset once per row costs more than the row itself. Call ``flush()`` right
+    before writing a checkpoint so that the row count recorded in the checkpoint is the
+    row count on disk.
+    """
+
+    _CHUNK = 1024
+    _BUFFER_ROWS = 256
+
+    def __init__(self, h5file, path):
+        self._f = h5file
+        self.path = str(path)
+        self._keys = None        # ordered series names, fixed by the first row
+        self._dtypes = {}
+        self._rows_on_disk = 0
+        self._buffer = []
+        if "series" in self._f:
+            series = self._f["series"]
+            names = list(series.keys())
+            if names:
+                lengths = {series[k].shape[0] for k in names}
+                if len(lengths) != 1:
+                    raise InputError(self.path, "series datasets have different lengths")
+                self._keys = names
+                self._dtypes = {k: series[k].dtype for k in names}
+                self._rows_on_disk = lengths.pop()
+
+    @classmethod
+    def create(cls, path, scene_text: str, ranks: int, version: str) -> "RunFile":
+        """Create (overwrite) a run file with its root attributes."""
+        f = h5py.File(path, "w")
+        f.attrs["mpigran_version"] = str(version)
+        f.attrs["scene"] = str(scene_text)
+        f.attrs["ranks"] = int(ranks)
+        f.create_group("series")
+        return cls(f, path)
+
+    @classmethod
+    def open_append(cls, path) -> "RunFile":
+        """Reopen an existing run file for a restart; then ``truncate_series``."""
+        path = str(path)
+        if not os.path.isfile(path):
+            raise InputError(path, "no such file")
+        try:
+            f = h5py.File(path, "r+")
+        except OSError as e:
+            raise InputError(path, f"cannot open as HDF5 run file ({e})") from None
+        if "mpigran_version" not in f.attrs:
+            f.close()
+            raise InputError(path, "not an mpigran run file (no mpigran_version attribute)")
+        f.require_group("series")
+        return cls(f, path)
+
+    # -- series
+
+    @property
+    def n_rows(self) -> int:
+        """Rows appended so far, written or still buffered."""
+        return self._rows_on_disk + len(self._buffer)
+
+    @property
+    def series_names(self):
+        return list(self._keys) if self._keys is not None else []
+
+    def append_series(self, row: dict) -> None:
+        """Append one output row; every row must carry the same names as the first."""
+        if self._keys is None:
+            if not row:
+                raise ValueError("series row is empty")
+            self._keys = list(row.keys())
+            for k, v in row.items():
+                kind = np.asarray(v).dtype.kind
+                if kind in "iu":
+                    self._dtypes[k] = np.dtype(np.int64)
+                elif kind == "b":
+                    self._dtypes[k] = np.dtype(np.bool_)
+                elif kind == "f":
+                    self._dtypes[k] = np.dtype(np.float64)
+                else:
+                    raise ValueError(f"series '{k}': unsupported value {v!r}")
+        elif set(row.keys()) != set(self._keys):
+            missing = sorted(set(self._keys) - set(row))
+            extra = sorted(set(row) - set(self._keys))
+            raise ValueError(f"series row keys differ from the first row's: "
+                             f"missing {missing}, unexpected {extra}")
+        values = []
+        for k in self._keys:
+            v = row[k]
+            kind = np.asarray(v).dtype.kind
+            want = self._dtypes[k].kind
+            if np.ndim(v) != 0 or kind not in "biuf" or (want in "ib" and kind == "f") \
+                    or (want == "b" and kind != "b"):
+                raise ValueError(f"series '{k}': value {v!r} does not fit a "
+                                 f"{self._dtypes[k]} column")
+            values.append(v)
+        self._buffer.append(values)
+        if len(self._buffer) >= self._BUFFER_ROWS:
+            self._write_buffer()
+
+    def _write_buffer(self):
+        if not self._buffer:
+            return
+        series = self._f["series"]
+        n0, m = self._rows_on_disk, len(self._buffer)
+        columns = list(zip(*self._buffer))
+        for k, col in zip(self._keys, columns):
+            if k not in series:
+                series.create_dataset(k, shape=(0,), maxshape=(None,), dtype=self._dtypes[k],
+                                      chunks=(self._CHUNK,))
+            ds = series[k]
+            ds.resize((n0 + m,))
+            ds[n0:] = np.asarray(col, dtype=self._dtypes[k])
+        self._rows_on_disk += m
+        self._buffer = []
+
+    def truncate_series(self, n_rows: int) -> None:
+        """Keep the first n_rows rows (restart: the rows up to the checkpoint)."""
+        n_rows = int(n_rows)
+        self._write_buffer()
+        if n_rows < 0:
+            raise ValueError(f"n_rows must be >= 0, got {n_rows}")
+        if n_rows > self._rows_on_disk:
+            raise InputError(self.path, f"has {self._rows_on_disk} series rows, "
+                                        f"the checkpoint expects {n_rows}")
+        for k in self.series_names:
+            self._f["series"][k].resize((n_rows,))
+        self._rows_on_disk = n_rows
+
+    # -- state groups
+
+    def write_snapshot(self, step: int, arrays: dict, attrs: dict | None = None) -> None:
+        """Write /snapshots/<step, 10 digits>/ (replaced if a restart rewrites it)."""
+        snaps = self._f.require_group("snapshots")
+        _replace_group(snaps, _snapshot_name(step), arrays, attrs)
+
+    def truncate_snapshots(self, last_step: int) -> None:
+        """Drop snapshots after last_step (restart from a checkpoint at last_step)."""
+        if "snapshots" not in self._f:
+            return
+        snaps = self._f["snapshots"]
+        for name in list(snaps.keys()):
+            if int(name) > int(last_step):
+                del snaps[name]
+
+    def write_final(self, arrays: dict, attrs: dict | None = None) -> None:
+        _replace_group(self._f, "final", arrays, attrs)
+
+    def write_walls(self, arrays: dict, attrs: dict | None = None) -> None:
+        _replace_group(self._f, "walls", arrays, attrs)
+
+    def write_results(self, index: int, stage_type: str, attrs: dict) -> None:
+        """/results/<index>_<stage_type> holding the stage's results as attributes."""
+        results = self._f.require_group("results")
+        _replace_group(results, f"{int(index)}_{stage_type}", {}, attrs)
+
+    # -- lifecycle
+
+    def flush(self) -> None:
+        self._write_buffer()
+        self._f.flush()
+
+    def close(self) -> None:
+        if self._f.id.valid:
+            self.flush()
+            self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+def _result_order(name):
+    head = name.split("_")[0]
+    return (int(head) if head.isdigit() else 1 << 62, name)
+
+
+class Run:
+    """Read-only view of a run.h5 for notebooks.
+
+    Small things (attrs, series, results, the snapshot list) are read at open; /final,
+    /walls and snapshots are read on first use. The file is never left open, so a
+    notebook does not hold a lock on a run directory.
+    """
+
+    def __init__(self, path):
+        self.path = str(path)
+        with self._open() as f:
+            self.attrs = _read_attrs(f)
+            self.series = _read_arrays(f["series"]) if "series" in f else {}
+            self.results = {}
+            if "results" in f:
+                names = sorted(f["results"].keys(), key=_result_order)
+                self.results = {n: _read_attrs(f["results"][n]) for n in names}
+            self.snapshots = sorted(int(s) for s in f["snapshots"].keys()) \
+                if "snapshots" in f else []
+
+    def _open(self):
+        try:
+            return h5py.File(self.path, "r")
+        except OSError as e:
+            raise InputError(self.path, f"cannot open run file ({e})") from None
+
+    def _group(self, name):
+        with self._open() as f:
+            if name not in f:
+                return {}
+            return _read_arrays(f[name])
+
+    @property
+    def scene_text(self) -> str:
+        return self.attrs.get("scene", "")
+
+    @cached_property
+    def final(self) -> dict:
+        return self._group("final")
+
+    @cached_property
+    def walls(self) -> dict:
+        return self._group("walls")
+
+    def snapshot(self, step: int) -> dict:
+        if int(step) not in self.snapshots:
+            raise KeyError(f"{self.path}: no snapshot at step {step}")
+        return self._group(f"snapshots/{_snapshot_name(step)}")
+
+    def __repr__(self):
+        n = len(next(iter(self.series.values()))) if self.series else 0
+        return (f"Run({self.path!r}, {n} series rows, {len(self.snapshots)} snapshots, "
+                f"{len(self.results)} results)")
+
+
+def open_run(dir_or_file) -> Run:
+    """Open DIR/run.h5 (or the given .h5 file) for reading."""
+    p = Path(dir_or_file)
+    if p.is_dir():
+        p = p / "run.h5"
+    if not p.is_file():
+        raise InputError(p, "no such run file")
+    return Run(p)
