@@ -162,12 +162,22 @@ def cmd_report(args):
 
 
 def _warm_cache_once():
-    """Under MPI, rank 0 compiles the kernels into numba's cache while the others wait,
-    so that ranks never race on writing the cache."""
+    """Under MPI, one rank compiles the kernels into numba's cache while the others wait,
+    so that ranks never race on writing the cache. All ranks normally share one cache
+    directory (``mpigran.kernel_cache_dir()``, named by the kernel sources); a rank that
+    fell back to another has it warmed by the first rank that uses it (per node for a
+    directory under the temporary directory, which is usually node-local)."""
+    from . import kernel_cache_dir
     from .domain import world
     w = world()
     if w.size > 1:
-        if w.root:
+        import socket
+        import tempfile
+        d = kernel_cache_dir()
+        tmp = os.path.join(os.path.realpath(tempfile.gettempdir()), "")
+        key = (socket.gethostname(), d) if os.path.realpath(d).startswith(tmp) else d
+        keys = w.allgather(key)
+        if keys.index(key) == w.rank:
             from .warm import warm
             warm()
         w.barrier()

@@ -1,11 +1,15 @@
 """Compile every kernel once into numba's cache, on one process.
 
 Ranks of an MPI job then load the cache instead of racing to write it. The CLI calls
-``warm`` on rank 0 before the other ranks start their work."""
+``warm`` on one rank per cache directory before the other ranks start their work
+(``cli._warm_cache_once``). The cache directory is ``mpigran.kernel_cache_dir()``, named
+by a hash of the kernel sources, so every rank of a job finds the same one and a changed
+kernel is compiled afresh. ``python -m mpigran.warm`` warms it and prints where it is."""
 import numpy as np
 
 
 def warm():
+    """Compile (or load) every kernel; returns the cache directory."""
     from .engine import Engine
     from .kernels import layout as K
     from .measure import contact_forces, energies, coordination
@@ -33,3 +37,9 @@ def warm():
     # the multi-rank reduction of the wall forces (not reached on one rank)
     from .kernels.exact import fix_merge_ranks, FIX_LEN
     fix_merge_ranks(np.zeros((2, 4, FIX_LEN), np.int64), np.zeros((2, K.NW)), K.WFX, K.WFY)
+    from . import kernel_cache_dir
+    return kernel_cache_dir()
+
+
+if __name__ == "__main__":
+    print(warm())

@@ -10,8 +10,11 @@
 #SBATCH --time=24:00:00
 set -euo pipefail
 . ~/mpigran-env/bin/activate
-# each rank compiles nothing: warm the numba cache once on one rank first
-python -c "import mpigran.warm as w; w.warm()"
+# each rank compiles nothing: warm the numba cache once on one rank first. The cache
+# directory (printed) is named by a hash of the kernel sources, the same for every rank:
+# ~/.cache/mpigran/numba-<hash>, or $NUMBA_CACHE_DIR/mpigran-<hash> - on a filesystem
+# all nodes see. After a git pull that changes a kernel this compiles into a new one.
+python -m mpigran.warm
 srun mpigran run jobs/large/cfbc_256x256.toml --out "runs/cfbc_256x256_${SLURM_JOB_ID}" --quiet
 # continue a run that hit the time limit:
 #   srun mpigran run --restart runs/cfbc_256x256_<id>/checkpoint.h5 --quiet
