@@ -1,4 +1,4 @@
-"""Command line: ``mpigran run | bench | export | report``.
+"""Command line: ``mpigran run | status | bench | export | report``.
 
 User errors (a bad scene, an unreadable file, an impossible setting) end the program with
 one line on stderr and exit status 2, before anything is written. Any other failure on
@@ -23,7 +23,15 @@ def _parser():
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scene key, e.g. stages.1.velocity=1e-4")
     r.add_argument("--restart", metavar="CHECKPOINT", help="continue from a checkpoint.h5")
-    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--quiet", action="store_true",
+                   help="no progress bar or progress lines on stderr (log.txt keeps them)")
+    r.add_argument("--progress-every", type=float, default=60.0, metavar="SECONDS",
+                   help="off a terminal: a plain progress line every SECONDS on stderr "
+                        "and in log.txt (default 60; 0: none)")
+    st = sub.add_parser("status", help="what a run is doing, or how it ended (works "
+                                       "while it runs, from any host)")
+    st.add_argument("dirs", nargs="+", metavar="DIR")
+    st.add_argument("--json", action="store_true", help="print status.json with the verdict")
     b = sub.add_parser("bench", help="time the stepping loop of a scene's first stage")
     b.add_argument("scene")
     b.add_argument("--steps", type=int, default=2000)
@@ -56,13 +64,15 @@ def cmd_run(args):
     if args.restart:
         if args.scene or args.set:
             raise UserError("run --restart takes no scene file and no --set")
-        sim = Simulation(None, None, progress=not args.quiet, restart=args.restart)
+        sim = Simulation(None, None, progress=not args.quiet, restart=args.restart,
+                         progress_every=args.progress_every, echo_results=True)
     else:
         if not args.scene:
             raise UserError("run: a scene file is required")
         scene = _load(args.scene, args.set)
         out = args.out or os.path.join("runs", scene.name)
-        sim = Simulation(scene, out, progress=not args.quiet)
+        sim = Simulation(scene, out, progress=not args.quiet,
+                         progress_every=args.progress_every, echo_results=True)
     try:
         finished = sim.run()
     finally:
@@ -76,6 +86,26 @@ def cmd_run(args):
               file=sys.stderr)
         return 143
     return 0
+
+
+def cmd_status(args):
+    """One block per run directory; exit 0 when every run is running or finished, else
+    the code of the worst (3 stopped, 4 failed, 5 dead)."""
+    from .status import describe, EXIT
+    from .io.live import read_status, verdict
+    code = 0
+    for d in args.dirs:
+        if not os.path.isdir(d):
+            raise UserError(f"{d}: no such run directory")
+        if args.json:
+            st = read_status(d) or {}
+            state = verdict(st) if st else None
+            print(json.dumps({**st, "verdict": state}))
+        else:
+            text, state = describe(d)
+            print(text)
+        code = max(code, EXIT.get(state, 0))
+    return code
 
 
 def cmd_bench(args):
@@ -190,8 +220,8 @@ def main(argv=None):
     from .io import InputError
     from .engine import SimulationError
     from .domain import DecompositionError
-    handlers = {"run": cmd_run, "bench": cmd_bench, "export": cmd_export,
-                "report": cmd_report}
+    handlers = {"run": cmd_run, "status": cmd_status, "bench": cmd_bench,
+                "export": cmd_export, "report": cmd_report}
     try:
         return handlers[args.command](args)
     except (SceneError, InputError, UserError, DecompositionError) as e:

@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import sys
 import time
 
@@ -16,6 +17,7 @@ from . import __version__
 from .domain import world as _world, StripDomain
 from .engine import Engine, SimulationError, collision_time, history_rows
 from .io import InputError, RunFile, write_checkpoint, read_checkpoint, read_checkpoint_attrs
+from .io.live import SERIES, LiveSeries, write_status
 from .rows import redistribute, stream
 from .kernels import layout as K
 from .measure import series_row, grain_area
@@ -26,40 +28,96 @@ from .walls import Walls
 
 
 class Progress:
-    """A progress line on rank 0 when stderr is a terminal (stage, rate, ETA, nu, Z, N)."""
+    """Rank 0's progress. On a terminal, a bar redrawn in place (stage, rate, ETA, nu, Z,
+    N); off a terminal (a batch job, ``> log 2>&1``), one plain line every ``every``
+    seconds on stderr. The plain lines also go to log.txt (``log``), terminal or not,
+    ``quiet`` or not: a batch log says what a long stage is doing."""
 
-    def __init__(self, enabled):
-        self.enabled = enabled and sys.stderr.isatty()
-        self.t_last = 0.0
+    def __init__(self, enabled, every=60.0, log=None):
+        tty = sys.stderr.isatty()
+        self.enabled = enabled and tty          # the bar
+        self.lines = enabled and not tty        # plain lines on stderr
+        self.every = float(every or 0.0)
+        self.log = log
+        self.t_bar = 0.0
+        self.t_line = time.monotonic()
 
-    def update(self, text, force=False):
-        if not self.enabled:
-            return
+    def due(self):
+        """Whether a plain line is due (the caller then builds the text)."""
+        return self.every > 0 and time.monotonic() - self.t_line >= self.every
+
+    def update(self, text, line=None):
         now = time.monotonic()
-        if force or now - self.t_last > 0.5:
-            self.t_last = now
+        if self.enabled and now - self.t_bar > 0.5:
+            self.t_bar = now
             sys.stderr.write("\r" + text[:150].ljust(150))
             sys.stderr.flush()
+        if line is not None:
+            self.t_line = now
+            stamped = time.strftime("%Y-%m-%d %H:%M:%S ") + line
+            if self.log is not None:
+                self.log(stamped, echo=False)
+            if self.lines:
+                print(stamped, file=sys.stderr, flush=True)
 
     def close(self):
         if self.enabled:
             sys.stderr.write("\n")
 
 
+def _fmt_time(seconds):
+    if not np.isfinite(seconds):
+        return "?"
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def _plain(value):
+    """A JSON-able Python scalar of a row or result value."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value)
+    return value
+
+
 class Simulation:
-    def __init__(self, scene, out_dir, world=None, progress=True, restart=None):
+    HEARTBEAT = 5.0     # seconds between status.json updates (at most; at outputs)
+
+    def __init__(self, scene, out_dir, world=None, progress=True, restart=None,
+                 progress_every=60.0, echo_results=False):
+        """``progress``: the bar (terminal) or plain lines every ``progress_every``
+        seconds (off a terminal) on stderr; ``echo_results``: each stage's results in
+        one line on stdout (the CLI's batch log)."""
         self.scene = scene
         self.out_dir = str(out_dir)
         self.world = world or _world()
-        self.progress = Progress(progress and self.world.root)
+        self.progress = Progress(progress and self.world.root, progress_every, self.log)
+        self.echo_results = echo_results and self.world.root
         self._logf = None
         self._stop_requested = False
+        self.live = None
+        self.results_so_far = {}
+        self._last_row = None
+        self._last_checkpoint = None
+        self._state, self._message = "starting", None
+        self._t_wall0 = time.time()
+        self._hb = (time.monotonic(), 0)       # (time, step) of the last heartbeat
+        self._hb_interval = self.HEARTBEAT
+        self._rate = float("nan")
         if restart is None:
             self._fresh()
         else:
             self._restart(restart)
         self.n_grains = int(self.world.int_sum(np.array([self.engine.grains.n_own]))[0])
         self.area = grain_area(self.engine, self.world)
+        self._hb = (time.monotonic(), self.engine.step)
+        self._write_status("running")
 
     # ---- setup ---------------------------------------------------------------------
     def _domain(self, grains, length, rmax, skin, dom=None):
@@ -227,19 +285,62 @@ class Simulation:
             self.run_file = RunFile.open_append(os.path.join(self.out_dir, "run.h5"))
             self.run_file.truncate_series(int(attrs["rows"]))
             self.run_file.truncate_snapshots(e.step)
+            self.results_so_far = self.run_file.read_results(self.stage_index)
+            if self.run_file.series_names:
+                self.live = LiveSeries.from_rows(os.path.join(self.out_dir, SERIES),
+                                                 self.run_file.series_arrays(),
+                                                 self.run_file.n_rows)
+            self._last_checkpoint = {"path": os.path.abspath(path), "step": e.step}
             self._logf = open(os.path.join(self.out_dir, "log.txt"), "a")
         self.log(f"restart from {path} at step {e.step} on {self.world.size} rank(s)")
 
     # ---- output --------------------------------------------------------------------
-    def log(self, msg):
+    def log(self, msg, echo=True):
+        """A line in log.txt (rank 0); warnings also on stderr."""
         if not self.world.root:
             return
         if self._logf is not None:
             self._logf.write(msg + "\n")
             self._logf.flush()
-        if msg.startswith("warning") or not self.progress.enabled:
-            if msg.startswith("warning"):
-                print(msg, file=sys.stderr)
+        if echo and msg.startswith("warning"):
+            print(msg, file=sys.stderr, flush=True)
+
+    # ---- live status (SPEC §8: a run read while it runs) ------------------------------
+    def _write_status(self, state, force=True):
+        """Replace status.json (rank 0): what ``mpigran status`` and ``open_run`` read
+        while the run runs, and its end state after."""
+        if not self.world.root or self.run_file is None and state == "running":
+            return
+        e = self.engine
+        stages = [sp.type for sp in self.scene.stages]
+        prog = self.prog or {}
+        ckpt = self._last_checkpoint
+        restart = None
+        if ckpt is not None:
+            restart = f"mpigran run --restart {ckpt['path']}"
+        status = {
+            "format": "mpigran-status", "version": __version__, "state": state,
+            "name": self.scene.name, "out_dir": os.path.abspath(self.out_dir),
+            "host": socket.gethostname(), "pid": os.getpid(), "ranks": self.world.size,
+            "grains": int(getattr(self, "n_grains", 0)), "started": self._t_wall0,
+            "heartbeat": time.time(), "heartbeat_interval": self._hb_interval,
+            "step": int(e.step), "rows": int(self.live.rows) if self.live else 0,
+            "stages": stages, "stage_index": int(self.stage_index),
+            "stage_steps": int(prog.get("steps", 0)),
+            "stage_total": int(prog.get("total") or 0),
+            "stage_ends_on_criterion": bool(self.stage_index < len(stages) and
+                                            stages[self.stage_index] in ("relax",
+                                                                         "step_strain")),
+            "rate": self._rate, "eta_s": self._eta(), "last_row": self._last_row,
+            "results": self.results_so_far, "checkpoint": ckpt, "restart": restart,
+            "message": self._message,
+        }
+        write_status(self.out_dir, status)
+
+    def _eta(self):
+        prog = self.prog or {}
+        left = max((prog.get("total") or 0) - prog.get("steps", 0), 0)
+        return left / self._rate if self._rate > 0 else None
 
     def _start_audit(self, index):
         """Switch the audit for a stage that starts. An audited stage after one that was
@@ -267,6 +368,12 @@ class Simulation:
                                                      "kinetic_energy")})
         if self.run_file is not None:
             self.run_file.append_series(row)
+            if self.live is None:
+                self.live = LiveSeries(
+                    os.path.join(self.out_dir, SERIES), list(row),
+                    ["i" if np.asarray(v).dtype.kind in "iub" else "f" for v in row.values()])
+            self.live.append(row)
+            self._last_row = {k: _plain(v) for k, v in row.items()}
         return row
 
     def _check_energy(self, row):
@@ -390,7 +497,9 @@ class Simulation:
                  "audit_origin": json.dumps(list(self.audit_origin)),
                  "stage_rows": meta["stage_rows"], "rows": meta["rows"],
                  "ranks": self.world.size}
-        write_checkpoint(os.path.join(self.out_dir, "checkpoint.h5"), arrays, attrs)
+        path = os.path.join(self.out_dir, "checkpoint.h5")
+        write_checkpoint(path, arrays, attrs)
+        self._last_checkpoint = {"path": os.path.abspath(path), "step": int(attrs["step"])}
 
     def _meta(self, lazy=False):
         """The run's progress for a checkpoint. ``lazy``: keep the stage's rows as (list,
@@ -417,16 +526,46 @@ class Simulation:
 
     # ---- running -------------------------------------------------------------------
     def _show(self, stage, t0, steps0, row=None):
+        """The bar, the plain progress line when due, and the heartbeat (rank 0)."""
+        if not self.world.root:
+            return
         e = self.engine
-        rate = (e.step - steps0) / max(time.monotonic() - t0, 1e-9)
+        now = time.monotonic()
+        t_hb, step_hb = self._hb
+        line_due = self.progress.due()
+        if now - t_hb < self.HEARTBEAT and not line_due and not self.progress.enabled:
+            return
+        if e.step > step_hb and now > t_hb:
+            self._rate = (e.step - step_hb) / (now - t_hb)
+        elif not self._rate > 0:
+            self._rate = (e.step - steps0) / max(now - t0, 1e-9)
         total = self.prog.get("total") or 0
-        left = max(total - self.prog.get("steps", 0), 0)
-        eta = left / rate if rate > 0 else float("inf")
+        done = self.prog.get("steps", 0)
+        eta = self._eta()
+        eta = float("inf") if eta is None else eta
         txt = (f"stage {stage.index} {stage.spec.type}: step {e.step} "
-               f"[{self.prog.get('steps', 0)}/{total}] {rate:,.0f} steps/s ETA {eta:,.0f}s")
-        if row is not None:
-            txt += f" nu={row['nu']:.4f} Z={row['Z']:.3f} N={row['N']:.3g}"
-        self.progress.update(txt)
+               f"[{done}/{total}] {self._rate:,.0f} steps/s ETA {eta:,.0f}s")
+        last = row or self._last_row
+        if last is not None:
+            txt += f" nu={last['nu']:.4f} Z={last['Z']:.3f} N={last['N']:.3g}"
+        line = None
+        if line_due:
+            criterion = not stage.fixed_length
+            pct = 100.0 * done / total if total else 100.0
+            line = (f"progress: stage {stage.index + 1}/{len(self.scene.stages)} "
+                    f"{stage.spec.type}: step {e.step:,} (stage {done:,} of "
+                    f"{'at most ' if criterion else ''}{total:,}, {pct:.1f}%) "
+                    f"{self._rate:,.0f} steps/s, "
+                    f"{self._rate * self.n_grains / 1e6:.2f} M grain-steps/s, ETA "
+                    f"{'<= ' if criterion else ''}{_fmt_time(eta)}")
+            if last is not None:
+                line += (f", nu={last['nu']:.4f} Z={last['Z']:.3f} N={last['N']:.3g} "
+                         f"ke={last['kinetic_energy'] / max(self.n_grains, 1):.2e}/grain")
+        self.progress.update(txt, line)
+        if now - t_hb >= self.HEARTBEAT:
+            self._hb_interval = max(self.HEARTBEAT, 0.5 * self._hb_interval + 0.5 * (now - t_hb))
+            self._hb = (now, e.step)
+            self._write_status("running")
 
     def _next_chunk(self, stage):
         e = self.engine
@@ -493,6 +632,20 @@ class Simulation:
         t0, steps0 = time.monotonic(), self.engine.step
         if getattr(self, "_good", None) is None:
             self._keep_good()      # the initial (or restarted) state
+        self._state = "running"
+        try:
+            done = self._run_checked(until_step, t0, steps0)
+        except BaseException as err:
+            self._state = "failed"
+            self._message = f"{type(err).__name__}: {err}"
+            raise
+        self._state = "finished" if done else "stopped"
+        if not done:
+            self._message = ("stopped by SIGTERM" if self._stop_requested else
+                             f"stopped at step {self.engine.step}")
+        return done
+
+    def _run_checked(self, until_step, t0, steps0):
         try:
             return self._run(until_step, t0, steps0)
         except SimulationError as err:
@@ -538,11 +691,18 @@ class Simulation:
                     self._write_row()
                 if self.run_file is not None:
                     self.run_file.write_results(stage.index, spec.type, res)
+                self.results_so_far[f"{stage.index}_{spec.type}"] = {
+                    k: _plain(v) for k, v in res.items()}
+                summary = ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}"
+                                    for k, v in res.items())
                 self.log(f"stage {stage.index} {spec.type} done at step {self.engine.step}: "
-                         + ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}"
-                                     for k, v in res.items()))
+                         + summary)
+                if self.echo_results:
+                    print(f"{self.scene.name}: stage {stage.index} {spec.type} done at step "
+                          f"{self.engine.step}: {summary}", flush=True)
                 self.stage_index += 1
                 self.prog = {}
+                self._write_status("running")
             self.write_final()
             self.checkpoint()
             return True
@@ -558,9 +718,18 @@ class Simulation:
             pass  # not the main thread
 
     def close(self):
+        """Close run.h5, then record how the run ended in status.json (so a reader that
+        sees it ended can open run.h5)."""
+        had_file = self.run_file is not None
         if self.run_file is not None:
             self.run_file.close()
             self.run_file = None
+        if self.live is not None:
+            self.live.close()
+        if had_file and self.world.root:
+            state = self._state if self._state in ("finished", "stopped", "failed") \
+                else "stopped" if self._state == "starting" else "failed"
+            self._write_status(state)
         if self._logf is not None:
             self._logf.close()
             self._logf = None

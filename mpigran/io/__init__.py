@@ -10,11 +10,13 @@ one rank (rank 0); gathering is the caller's business.
     checkpoint  atomic checkpoints, read whole or by rank
     lammps      LAMMPS data files in and out
     export      XYZ and LAMMPS dump trajectories for OVITO
+    live        status.json and series.live: a run read while it runs
 """
 
 from .errors import InputError
 from .h5 import Streamed
-from .runfile import RunFile, Run, open_run
+from .runfile import RunFile, Run, LiveRun, open_run
+from .live import LiveSeries, read_status, write_status, verdict
 from .checkpoint import write_checkpoint, read_checkpoint, read_checkpoint_attrs
 from .lammps import read_lammps_data, write_lammps_data, lammps_data_init, DATA_TYPES
 from .export import write_xyz, write_lammps_dump
@@ -25,6 +27,11 @@ __all__ = [
     "RunFile",
     "Run",
     "open_run",
+    "LiveRun",
+    "LiveSeries",
+    "read_status",
+    "write_status",
+    "verdict",
     "write_checkpoint",
     "read_checkpoint",
     "read_checkpoint_attrs",

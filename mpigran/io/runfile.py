@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .live import ENDED, SERIES, read_live_series, read_status, verdict
 from .h5 import h5py, _read_arrays, _read_attrs, _replace_group
 
 
@@ -122,6 +123,13 @@ class RunFile:
         if len(self._buffer) >= self._BUFFER_ROWS:
             self._write_buffer()
 
+    def series_arrays(self, n_rows=None) -> dict:
+        """The first ``n_rows`` rows (all, by default) of every series, written or
+        buffered."""
+        self._write_buffer()
+        series = self._f["series"]
+        return {k: series[k][:n_rows] for k in self.series_names}
+
     def _write_buffer(self):
         if not self._buffer:
             return
@@ -178,6 +186,15 @@ class RunFile:
         results = self._f.require_group("results")
         _replace_group(results, f"{int(index)}_{stage_type}", {}, attrs)
 
+    def read_results(self, before=None) -> dict:
+        """The /results groups written so far (those of stages with index < ``before``),
+        name -> attrs, in stage order: what a restart reports as done."""
+        if "results" not in self._f:
+            return {}
+        names = sorted(self._f["results"].keys(), key=_result_order)
+        return {n: _read_attrs(self._f["results"][n]) for n in names
+                if before is None or _result_order(n)[0] < before}
+
     # -- lifecycle
 
     def flush(self) -> None:
@@ -209,6 +226,9 @@ class Run:
     /walls and snapshots are read on first use. The file is never left open, so a
     notebook does not hold a lock on a run directory.
     """
+
+    status = None      # status.json of the run, where it has one
+    state = "finished"
 
     def __init__(self, path):
         self.path = str(path)
@@ -257,11 +277,57 @@ class Run:
                 f"{len(self.results)} results)")
 
 
+class LiveRun(Run):
+    """A run still running (or one that died running): the series from series.live up
+    to its last complete row, the results of the stages done so far and the progress
+    from status.json; run.h5 itself is not touched (its writer holds it). Snapshots and
+    /final come with the finished file."""
+
+    def __init__(self, path, status):
+        self.path = str(path)
+        self.status = status
+        out_dir = os.path.dirname(self.path)
+        try:
+            with open(os.path.join(out_dir, "scene.toml")) as f:
+                scene = f.read()
+        except OSError:
+            scene = ""
+        self.attrs = {"mpigran_version": status.get("version", ""), "scene": scene,
+                      "ranks": int(status.get("ranks", 1))}
+        got = read_live_series(os.path.join(out_dir, SERIES))
+        self.series = got[0] if got is not None else {}
+        self.results = {k: dict(v) for k, v in sorted(status.get("results", {}).items(),
+                                                         key=lambda kv: _result_order(kv[0]))}
+        self.snapshots = []
+
+    @property
+    def state(self) -> str:
+        return verdict(self.status)
+
+    @cached_property
+    def final(self) -> dict:
+        return {}
+
+    @cached_property
+    def walls(self) -> dict:
+        return {}
+
+    def __repr__(self):
+        return f"Live{super().__repr__()[:-1]}, {self.state})"
+
+
 def open_run(dir_or_file) -> Run:
-    """Open DIR/run.h5 (or the given .h5 file) for reading."""
+    """Open DIR/run.h5 (or the given .h5 file) for reading. A run that has not ended
+    (its status.json says running: live, or dead without closing its file) is read from
+    its live files (``LiveRun``); an ended one from run.h5, with ``.status``."""
     p = Path(dir_or_file)
     if p.is_dir():
         p = p / "run.h5"
+    status = read_status(p.parent)
+    if status is not None and status.get("state") not in ENDED:
+        return LiveRun(p, status)
     if not p.is_file():
         raise InputError(p, "no such run file")
-    return Run(p)
+    run = Run(p)
+    run.status = status
+    return run
