@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 
+from .engine import collision_time
 from .kernels import layout as K
 from .kernels.measure import kinetic
 
@@ -122,7 +123,37 @@ class StepStrain(Relax):
     top wall. Both stresses come from relaxations under the same conditions, both walls
     held: first without the step (sigma0), then after it (sigma1). Measuring sigma0 at the
     end of a free-wall relaxation instead leaves a residual of the order of G eps at
-    eps = 1e-5 (SPEC §2 wants G independent of eps)."""
+    eps = 1e-5 (SPEC §2 wants G independent of eps).
+
+    Each phase ends by SPEC §8's rule: the kinetic-energy test holds *and* the wall shear
+    stress sigma = -F_x(top wall)/l has stopped drifting -- the range (max - min) of the
+    readings taken at every output step over a trailing window of W steps is at most a
+    tolerance -- or at ``max_steps`` steps of the phase (then not converged).
+
+    - W: the period of the layer's slowest mode, the fundamental shear mode between held
+      walls, T1 = 2 h sqrt(rho / G), rho = sum m / (l h); G is the running estimate
+      |sigma - sigma0| / eps after the step and the confining stress N before it (G is
+      not known yet; N < G in every packing measured, G/N = 1.8-20, so the window is
+      longer than T1 and the tolerance tighter than G's: conservative). W is at least
+      ``WINDOW_TCOL`` collision times and at most max_steps / ``WINDOW_CAP`` steps, so that
+      a packing with G -> 0 does not wait forever; ``drift_window`` (time, > 0) sets W.
+    - the tolerance: ``drift_tolerance`` x |sigma - sigma0| after the step and
+      ``drift_tolerance`` x eps N before it, never below ``drift_floor`` k_n eps (packings
+      whose stress is ~0). ``drift_tolerance = 0`` turns the drift test off (the KE test
+      alone, as relax).
+    - ``G_err = (R_before + R_after) / eps`` from the two final window ranges R: each final
+      reading lies within R of the limit it tends to -- within R/2 for a decaying
+      oscillation whose period fits in the window, and within R for a non-oscillating
+      exponential decay of time constant up to W / ln 2. ``converged = false`` (and a
+      warning) when G_err > 1% of |G| (not tested when |G| < drift_floor k_n, a packing
+      that carries no shear stress) or when a phase ended at max_steps.
+
+    The readings of the window live in ``prog`` (the checkpoint), bounded to the longest
+    window: max_steps / WINDOW_CAP steps of them."""
+
+    WINDOW_TCOL = 20        # W >= 20 t_col
+    WINDOW_CAP = 20         # W <= max_steps / 20 steps (25000 at the default max_steps)
+    G_REL = 0.01            # converged: G_err <= 1% |G|
 
     def configure_walls(self, w):
         w.set_mode(0, K.HELD)
@@ -130,36 +161,152 @@ class StepStrain(Relax):
 
     def start(self, sim, prog):
         super().start(sim, prog)
-        prog["phase"] = "before"
-        prog["phase_start"] = 0
+        g = sim.engine.grains
+        mass = sim.world.exact_sum(g.C[:g.n_own, K.M])
+        c = sim.scene.contact
+        m_mean = mass / sim.n_grains
+        tcol = collision_time(c.kn, c.gamma, 0.5 * m_mean)
+        if tcol is None:                 # an overdamped contact: the undamped half period
+            tcol = math.pi / math.sqrt(2.0 * c.kn / m_mean)
+        prog["mass"] = float(mass)
+        prog["tcol"] = float(tcol)
+        self._begin_phase(sim, prog, "before")
+
+    def _begin_phase(self, sim, prog, phase):
+        prog["phase"] = phase
+        prog["phase_start"] = prog["steps"]
+        prog["phase_step0"] = int(sim.engine.step)
+        prog["last_read"] = -1
+        prog["win"] = []                  # [step, sigma] readings of the trailing window
+
+    # ---- the drift test -----------------------------------------------------------------
+    def _sigma(self, sim):
+        return float(-sim.engine.walls.state[1, K.WFX] / sim.length)
+
+    def _confining(self, sim):
+        return abs(float(sim.engine.walls.state[1, K.WFY] / sim.length))
+
+    def _cap_steps(self):
+        return max(1, self.spec.max_steps // self.WINDOW_CAP)
+
+    def _keep_steps(self, sim):
+        dw = self.spec.drift_window
+        if dw:
+            return max(self._cap_steps(), int(math.ceil(dw / sim.engine.dt)))
+        return self._cap_steps()
+
+    def _modulus_scale(self, sim, prog, sigma):
+        """G's running estimate after the step; the proxy N before it."""
+        if prog["phase"] == "after":
+            return abs(sigma - prog["sigma0"]) / self.spec.eps
+        return self._confining(sim)
+
+    def _window_steps(self, sim, prog, g_scale):
+        dt = sim.engine.dt
+        if self.spec.drift_window:
+            return int(math.ceil(self.spec.drift_window / dt))
+        w = sim.engine.walls
+        h = w.h
+        rho = prog["mass"] / (sim.length * h)
+        g = max(g_scale, self.spec.drift_floor * sim.scene.contact.kn)
+        t1 = 2.0 * h * math.sqrt(rho / g)
+        t = max(t1, self.WINDOW_TCOL * prog["tcol"])
+        return min(int(math.ceil(t / dt)), self._cap_steps())
+
+    def _tolerance(self, sim, prog, g_scale):
+        eps = self.spec.eps
+        floor = self.spec.drift_floor * sim.scene.contact.kn * eps
+        return max(self.spec.drift_tolerance * g_scale * eps, floor)
+
+    def _read(self, sim, prog, step):
+        win = prog["win"]
+        win.append([step, self._sigma(sim)])
+        oldest = step - self._keep_steps(sim)
+        k = 0
+        while k < len(win) and win[k][0] < oldest:
+            k += 1
+        if k:
+            del win[:k]
+        prog["last_read"] = step
+
+    def _drift(self, sim, prog, step):
+        """(range over the window, window length in steps, phase long enough, tolerance)"""
+        sigma = prog["win"][-1][1]
+        g_scale = self._modulus_scale(sim, prog, sigma)
+        n = self._window_steps(sim, prog, g_scale)
+        vals = [s for t, s in prog["win"] if t >= step - n]
+        rng = max(vals) - min(vals)
+        full = step - prog["phase_step0"] >= n
+        return rng, n, full, self._tolerance(sim, prog, g_scale)
 
     def finished(self, sim, prog):
-        steps = prog["steps"] - prog["phase_start"]
-        converged = steps > 0 and _ke_per_grain(sim) < self.spec.ke_threshold
-        if prog["phase"] == "before":
-            if not (converged or steps >= self.spec.max_steps):
-                return False
-            e = sim.engine
-            w = e.walls
-            prog["converged_before"] = bool(converged)
-            prog["sigma0"] = -w.state[1, K.WFX] / sim.length
-            yb = w.state[0, K.WY] + w.radius      # the bottom wall's inner tangent line
-            e.affine_shear(self.spec.eps, yb)
-            e.prime()
-            prog["phase"] = "after"
-            prog["phase_start"] = prog["steps"]
-            prog["total"] = prog["steps"] + self.spec.max_steps
+        e = sim.engine
+        step = int(e.step)
+        in_phase = prog["steps"] - prog["phase_start"]
+        limit = in_phase >= self.spec.max_steps
+        # decisions only where a reading is taken: at output steps (and at the step
+        # limit), once per step -- so a restart at any step decides as the run did
+        if step == prog["last_read"] or not (limit or step % sim.scene.output.series_every == 0):
             return False
-        if converged:
-            prog["converged"] = bool(prog["converged_before"])
+        self._read(sim, prog, step)
+        if in_phase == 0:
+            return False
+        ke = _ke_per_grain(sim)
+        ke_ok = ke < self.spec.ke_threshold
+        rng, n, full, tol = self._drift(sim, prog, step)
+        drift_ok = full and rng <= tol if self.spec.drift_tolerance > 0 else True
+        if not ((ke_ok and drift_ok) or limit):
+            return False
+        ph = prog["phase"]
+        prog[f"converged_{ph}"] = bool(ke_ok and drift_ok)
+        prog[f"steps_{ph}"] = int(in_phase)
+        prog[f"drift_{ph}"] = float(rng)
+        prog[f"tolerance_{ph}"] = float(tol)
+        prog[f"window_{ph}"] = int(n)
+        prog[f"ke_{ph}"] = float(ke)
+        if ph == "after":
             return True
-        return prog["steps"] >= prog["total"]
+        w = e.walls
+        prog["sigma0"] = self._sigma(sim)
+        yb = w.state[0, K.WY] + w.radius      # the bottom wall's inner tangent line
+        e.affine_shear(self.spec.eps, yb)
+        e.prime()
+        self._begin_phase(sim, prog, "after")
+        prog["last_read"] = step              # the step's reading is sigma0's
+        prog["total"] = prog["steps"] + self.spec.max_steps
+        return False
 
     def results(self, sim, prog, rows):
-        out = super().results(sim, prog, rows)
+        eps = self.spec.eps
+        out = {"steps": int(prog["steps"])}
+        last = sim.measure_row()
+        for k in ("Z", "Z_nr", "N", "sigma", "N_bottom", "sigma_bottom", "nu", "h",
+                  "kinetic_energy"):
+            out[k] = last[k]
         out["sigma0"] = prog["sigma0"]
-        out["G"] = (out["sigma"] - prog["sigma0"]) / self.spec.eps
-        out["eps"] = self.spec.eps
+        out["eps"] = eps
+        G = (out["sigma"] - prog["sigma0"]) / eps
+        g_err = (prog["drift_before"] + prog["drift_after"]) / eps
+        out["G"] = G
+        out["G_err"] = g_err
+        for ph in ("before", "after"):
+            for k in ("steps", "drift", "tolerance", "window", "converged"):
+                out[f"{k}_{ph}"] = prog[f"{k}_{ph}"]
+        floor = self.spec.drift_floor * sim.scene.contact.kn
+        precise = abs(G) < floor or g_err <= self.G_REL * abs(G)
+        converged = prog["converged_before"] and prog["converged_after"] and precise
+        tag = f"warning: stage {self.index} ({self.spec.type})"
+        for ph in ("before", "after"):
+            if not prog[f"converged_{ph}"]:
+                sim.log(f"{tag}: the {ph}-step phase stopped at max_steps "
+                        f"{self.spec.max_steps} unsettled (KE per grain "
+                        f"{prog[f'ke_{ph}']:.3g}, threshold {self.spec.ke_threshold:g}; sigma "
+                        f"range {prog[f'drift_{ph}']:.3g} over {prog[f'window_{ph}']} steps, "
+                        f"tolerance {prog[f'tolerance_{ph}']:.3g})")
+        if not precise:
+            sim.log(f"{tag}: G = {G:.6g} +- {g_err:.3g} (G_err above {self.G_REL:.0%} of |G|: "
+                    f"the wall stress still drifts; lower drift_tolerance or raise max_steps)")
+        out["converged"] = bool(converged)
         return out
 
 

@@ -59,7 +59,8 @@ _RELAX_KEYS = ("damping", "ke_threshold", "max_steps")
 _STAGE_KEYS: dict[str, tuple[str, ...]] = {
     "compact": ("speed", "damping", "max_steps", "normal_stress"),
     "relax": _RELAX_KEYS,
-    "step_strain": ("strain",) + _RELAX_KEYS,
+    "step_strain": ("strain",) + _RELAX_KEYS + ("drift_tolerance", "drift_window",
+                                                "drift_floor"),
     "shear_cvbc": _DURATION_KEYS + _DRIVE_KEYS,
     "shear_cfbc": _DURATION_KEYS + _DRIVE_KEYS + ("normal_stress", "ramp_time"),
 }
@@ -68,7 +69,9 @@ _STAGE_KEYS: dict[str, tuple[str, ...]] = {
 _STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
     "compact": {"speed": 0.05, "damping": 0.02},
     "relax": {"damping": 0.02, "ke_threshold": 1e-14, "max_steps": 500000},
-    "step_strain": {"strain": 1e-5, "damping": 0.02, "ke_threshold": 1e-14, "max_steps": 500000},
+    # drift_*: SPEC §8's end rule of the two held-wall phases (protocols.StepStrain)
+    "step_strain": {"strain": 1e-5, "damping": 0.02, "ke_threshold": 1e-14, "max_steps": 500000,
+                    "drift_tolerance": 1e-3, "drift_window": 0.0, "drift_floor": 1e-6},
     "shear_cvbc": {"damping": 0.0},
     "shear_cfbc": {"damping": 0.0, "ramp_time": 0.0},
 }
@@ -159,6 +162,9 @@ class Stage:
     ke_threshold: float | None = None
     max_steps: int | None = None
     ramp_time: float | None = None
+    drift_tolerance: float | None = None
+    drift_window: float | None = None
+    drift_floor: float | None = None
 
     def __post_init__(self):
         if self.type not in _STAGE_DEFAULTS:
@@ -531,6 +537,10 @@ _STAGE_CHECKS: dict[str, Check] = {
     "velocity": _POS, "shear_rate": _POS, "normal_stress": _POS,
     "speed": _POS, "damping": _NONNEG, "ke_threshold": _POS, "max_steps": _POS_INT,
     "ramp_time": _NONNEG,
+    # 0 turns the drift test off (the KE test alone); a window of 0 is the automatic one
+    "drift_tolerance": _real("a non-negative number (0: no drift test)", lambda x: x >= 0),
+    "drift_window": _real("a non-negative time (0: automatic)", lambda x: x >= 0),
+    "drift_floor": _POS,
 }
 
 
