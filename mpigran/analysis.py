@@ -154,8 +154,14 @@ def load_runs(dirs, warn=None):
                        mu=float(scene.get("contact", {}).get("mu", float("nan"))),
                        count=int(count), seed=int(grains.get("seed", 0)))
         types = {k.partition("_")[2] for k in run.results}
-        if "step_strain" in types or ("relax" in types and not types & set(SHEAR)):
+        planned = {st.get("type") for st in scene.get("stages", [])}
+        if "step_strain" in types or ("relax" in types and not planned & set(SHEAR)):
             info.kinds.add("static")
+        state = getattr(run, "state", "finished")
+        if state != "finished" and warn:
+            warn(f"{info.path}: {state} (stage {len(run.results) + 1} of "
+                 f"{len(planned and scene['stages'])}): only its finished stages are "
+                 "reported")
         info.kinds |= types & set(SHEAR)
         if not info.kinds and warn:
             warn(f"{info.path}: no relax, step_strain or shear results (unfinished run?)")

@@ -26,9 +26,12 @@ then writes the final state into status.json, so a reader that sees ``finished``
 
 from __future__ import annotations
 
+import functools
 import json
+import operator
 import os
 import socket
+import struct
 import time
 
 import numpy as np
@@ -36,7 +39,8 @@ import numpy as np
 STATUS = "status.json"
 SERIES = "series.live"
 _FORMAT = "mpigran-live-series"
-_MAGIC = np.uint64(0x6D70_6772_616E_0001)      # "mpgran" and a version
+_MAGIC_INT = 0x6D70_6772_616E_0001               # "mpgran" and a version
+_MAGIC = np.uint64(_MAGIC_INT)
 ENDED = ("finished", "stopped", "failed")
 
 __all__ = ["STATUS", "SERIES", "LiveSeries", "read_live_series", "write_status",
@@ -72,6 +76,9 @@ class LiveSeries:
             self.rows = int(keep_rows)
             os.truncate(self.path, len(self._header) + self.rows * self._dtype.itemsize)
         self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND)
+        fmt = "<" + "".join("q" if k == "i" else "d" for k in self.kinds)
+        self._pack = struct.Struct(fmt).pack
+        self._words = struct.Struct(f"<{len(self.kinds)}Q").unpack
 
     @classmethod
     def from_rows(cls, path, series, n_rows):
@@ -88,11 +95,13 @@ class LiveSeries:
         return live
 
     def append(self, row):
-        """One row (a dict with every column)."""
-        words = np.empty((1, len(self.names)), np.uint64)
-        for j, (k, kd) in enumerate(zip(self.names, self.kinds)):
-            words[0, j] = (np.int64(row[k]) if kd == "i" else np.float64(row[k])).view(np.uint64)
-        self._write(words)
+        """One row (a dict with every column): one ``write``."""
+        payload = self._pack(*[int(row[k]) if kd == "i" else float(row[k])
+                               for k, kd in zip(self.names, self.kinds)])
+        check = functools.reduce(operator.xor, self._words(payload), 0)
+        check ^= self.rows ^ _MAGIC_INT
+        os.write(self._fd, payload + struct.pack("<Q", check))
+        self.rows += 1
 
     def _write(self, words):
         rec = np.empty(words.shape[0], self._dtype)

@@ -330,4 +330,6 @@ def open_run(dir_or_file) -> Run:
         raise InputError(p, "no such run file")
     run = Run(p)
     run.status = status
+    if status is not None:
+        run.state = status["state"]
     return run
