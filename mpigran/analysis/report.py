@@ -1,0 +1,282 @@
+"""``mpigran report``: every figure and table of the given run directories, and the
+markdown summary."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .loading import PAPER, load_runs
+from .shear import fig_cfbc, fig_cfbc_chains, fig_cvbc, fig_force_chains
+from .spectra import cvbc_spectra, eta_by_point
+from .static import static_fits, fig_static
+from .tables import _group_mean, shear_table, static_table
+
+
+def _f(x, nd=3):
+    if x is None or (isinstance(x, float) and not np.isfinite(x)):
+        return "–"
+    if isinstance(x, float) and x != 0 and (abs(x) < 1e-3 or abs(x) >= 1e4):
+        return f"{x:.{max(nd - 1, 1)}e}"
+    return f"{x:.{nd}f}"
+
+
+def _pm(v, e, nd=3):
+    return f"{_f(v, nd)} ± {_f(e, nd)}" if e is not None and np.isfinite(e) else _f(v, nd)
+
+
+_LABELS = {}
+
+
+def _set_labels(paths):
+    """Short names of run directories for tables: the basename, or parent/basename where
+    basenames repeat (the same point in two sweeps)."""
+    _LABELS.clear()
+    base = [os.path.basename(p) for p in paths]
+    for p, b in zip(paths, base):
+        _LABELS[p] = b if base.count(b) == 1 else os.path.join(
+            os.path.basename(os.path.dirname(p)), b)
+
+
+def _label(path):
+    return _LABELS.get(path, os.path.basename(path))
+
+
+def _md_table(header, rows):
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def report(dirs, out_dir, n_boot=100):
+    """Figures (PNG) and ``summary.md`` of the run directories ``dirs`` into ``out_dir``.
+
+    ``dirs``: run directories, or directories holding run directories (searched
+    recursively for run.h5). Returns {"figures": [paths], "summary": path, "fits": ...}.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    notes = []
+    runs = load_runs(dirs, warn=notes.append)
+    _set_labels([r.path for r in runs])
+    md = ["# mpigran report", "",
+          f"{len(runs)} run(s) from: " + ", ".join(f"`{d}`" for d in dirs), ""]
+    kinds = {k: sum(k in r.kinds for r in runs)
+             for k in ("static", "shear_cvbc", "shear_cfbc")}
+    md.append("Static sweep points: {static}; CVBC runs: {shear_cvbc}; CFBC runs: "
+              "{shear_cfbc}.".format(**kinds))
+    md.append("")
+    figures = []
+
+    # ---- Fig 1
+    p, meta = fig_force_chains(runs, out, notes)
+    if p:
+        figures.append(p)
+        md += ["## Fig. 1 — force chains (CVBC)", "",
+               f"![fig1]({os.path.basename(p)})", "",
+               f"Run `{meta['run']}`, {meta['n_snapshots']} snapshots in the shear stage's "
+               "steady part (its second half, or the whole stage if it has fewer than "
+               "two there): most "
+               f"jammed at step {meta['jammed'][0]} (Z = {meta['jammed'][1]:.2f}, "
+               f"{meta['jammed'][2]} loaded contacts), loosest at step {meta['loose'][0]} "
+               f"(Z = {meta['loose'][1]:.2f}, {meta['loose'][2]} loaded contacts). Wall "
+               "grains at a snapshot are rebuilt from the final /walls and the stage "
+               "velocity.", ""]
+
+    # ---- Fig 2
+    rows = static_table(runs)
+    fits = static_fits(rows, n_boot=n_boot) if rows else {}
+    p = fig_static(rows, fits, out, notes)
+    if p:
+        figures.append(p)
+        md += ["## Fig. 2 — static packings", "", f"![fig2]({os.path.basename(p)})", ""]
+        md += _static_md(rows, fits)
+
+    # ---- Fig 3
+    cv = shear_table(runs, "shear_cvbc")
+    spectra = cvbc_spectra(runs) if cv else {}
+    p = fig_cvbc(runs, cv, spectra, out, notes)
+    if p:
+        figures.append(p)
+        md += ["## Fig. 3 — CVBC shear", "", f"![fig3]({os.path.basename(p)})", "",
+               "Means over the second half of the shear stage (± std of the series; sem "
+               "by block averaging). eta: log-log slope of the Welch spectrum of sigma "
+               "over that same half, fitted in the band given (paper: ~0 below nu_c, "
+               "~-2 above).", ""]
+        md.append(_md_table(
+            ["run", "mu", "nu", "v", "strain", "<Z> ± std", "<sigma> ± sem", "<N> ± sem",
+             "eta ± err", "band (1/t0)"],
+            [[_label(t["path"]), _f(t["mu"], 2), _f(t["nu_mean"], 4),
+              f"{t['velocity']:g}", _f(t.get("strain_end", np.nan), 3),
+              _pm(t["Z_mean"], t["Z_std"], 2), _pm(t["sigma_mean"], t["sigma_sem"]),
+              _pm(t["N_mean"], t["N_sem"]),
+              _pm(spectra[t["path"]].eta, spectra[t["path"]].eta_err, 2)
+              if t["path"] in spectra else "–",
+              (f"{spectra[t['path']].band[0]:.2g}–{spectra[t['path']].band[1]:.2g}"
+               if t["path"] in spectra else "–")]
+             for t in sorted(cv, key=lambda t: (t["nu_mean"], t["velocity"]))]))
+        md.append("")
+        groups = eta_by_point(cv, spectra)
+        if any(g["n"] > 1 for g in groups):
+            md += ["Spectral slopes over seeds (mean ± standard error of the seeds' eta; "
+                   "paper: ~0 below nu_c, ~-2 above):", ""]
+            md.append(_md_table(["nu", "v", "seeds", "eta mean ± sem", "eta range"],
+                                [[_f(g["nu"], 3), f"{g['velocity']:g}", str(g["n"]),
+                                  _pm(g["eta_mean"], g["eta_sem"], 2),
+                                  f"{g['eta_min']:.2f} … {g['eta_max']:.2f}"]
+                                 for g in groups]))
+            md.append("")
+
+    # ---- Fig 4
+    cf = shear_table(runs, "shear_cfbc")
+    p = fig_cfbc(cf, fits, out, notes)
+    if p:
+        figures.append(p)
+        md += ["## Fig. 4 — CFBC shear", "", f"![fig4]({os.path.basename(p)})", "",
+               "Steady state = second half of the shear stage. <N> is the measured normal "
+               "stress on the top wall (it should average to the applied N).", ""]
+        md.append(_md_table(
+            ["run", "mu", "v", "N applied", "<N> measured", "strain", "nu range in stage",
+             "<nu> ± std", "sem(nu)", "nu drift", "<Z> ± std", "<Z_nr>", "paper <nu>",
+             "paper <Z>"],
+            [[_label(t["path"]), _f(t["mu"], 2), f"{t['velocity']:g}",
+              f"{t['N_applied']:g}", _f(t["N_mean"]), _f(t.get("strain_end", np.nan), 3),
+              f"{_f(t.get('nu_min', np.nan), 3)}–{_f(t.get('nu_max', np.nan), 3)}",
+              _pm(t["nu_mean"], t["nu_std"], 4), _f(t["nu_sem"], 4),
+              _f(t.get("nu_drift", np.nan), 4) + ("" if t.get("steady", False) else " (!)"),
+              _pm(t["Z_mean"], t["Z_std"], 2), _f(t["Z_nr_mean"], 2)] + _paper_cfbc(t)
+             for t in sorted(cf, key=lambda t: (t["mu"], t["velocity"], t["N_applied"]))]))
+        md += ["", "nu drift: mean nu over the last quarter of the stage minus that over "
+               "the third quarter; (!) marks a drift above max(3 sem, 0.002), i.e. a layer "
+               "that has not reached its steady state within the stage."]
+        bad = [t for t in cf if not t.get("steady", False)]
+        if bad:
+            notes.append(f"{len(bad)} CFBC run(s) not steady in the averaging window: " +
+                         ", ".join(f"`{_label(t['path'])}` (nu "
+                                   f"{t['nu_start']:.3f} at the first shear row, "
+                                   f"{t['nu_min']:.3f}–{t['nu_max']:.3f} over the stage)"
+                                   for t in bad[:8]))
+        md += ["", "Paper: <nu> ≈ 0.805 for N in 1e-6..1e-3 at v = 1e-4 (mu = 0.5), "
+               "above nu_c at N = 1e-2, below it at v = 1e-3 with N <= 1e-5; "
+               "frictionless <nu> ≈ 0.835.", ""]
+        p, meta = fig_cfbc_chains(runs, out, notes)
+        if p:
+            figures.append(p)
+            md += [f"![fig4 chains]({os.path.basename(p)})", ""] + \
+                  [f"- N = {m['N']:g} (`{_label(m['run'])}`): <nu> = {m['nu_mean']:.4f}, "
+                   f"<Z> = {m['Z_mean']:.2f}; drawn at step {m['step']} (Z = {m['Z']:.2f}, "
+                   f"{m['contacts']} loaded contacts)" for m in meta] + [""]
+
+    if notes:
+        md += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
+    path = out / "summary.md"
+    path.write_text("\n".join(md))
+    return {"figures": figures, "summary": str(path), "fits": fits, "notes": notes,
+            "runs": runs}
+
+
+def _paper_cfbc(t):
+    for mu, v, N, nu, nus, Z, zs in PAPER["cfbc"]:
+        if abs(t["mu"] - mu) < 1e-9 and abs(t["velocity"] - v) < 1e-12 and \
+                abs(t["N_applied"] - N) < 1e-12 * max(N, 1):
+            return [f"{nu} ± {nus}", f"{Z} ± {zs}"]
+    return ["–", "–"]
+
+
+def _fit_cells(e):
+    """Table cells of one Z variant's fits: power nu_c, alpha; jump nu_c, Z_c, alpha."""
+    pw, jp = e.get("power"), e.get("jump")
+    pb = pw.boot if pw is not None and pw.boot else {}
+    jb = jp.boot if jp is not None and jp.boot else {}
+    return [
+        f"{_pm(pw.nu_c, pw.nu_c_err, 4)} / {_f(pb.get('nu_c'), 4)}" if pw else "–",
+        f"{_pm(pw.alpha, pw.alpha_err, 2)} / {_f(pb.get('alpha'), 2)}" if pw else "–",
+        (f"{_f(jp.nu_c, 4)} in ({_f(jp.bracket[0], 3)}, {_f(jp.bracket[1], 3)}]"
+         f" / {_f(jb.get('nu_c'), 4)}") if jp else "–",
+        _pm(jp.Z_c, jp.Z_c_err, 2) if jp else "–",
+        _pm(jp.alpha, jp.alpha_err, 2) if jp else "–",
+    ]
+
+
+def _static_md(rows, fits):
+    md = []
+    md.append("Z, Z_nr, N at the end of relaxation (SPEC §7), G and Z after the step "
+              "strain; mean ± std over seeds.")
+    md.append("")
+    tab = []
+    for mu, size in sorted({(r["mu"], r["size"]) for r in rows}):
+        sel = [r for r in rows if r["mu"] == mu and r["size"] == size]
+        nu = np.array([r["nu"] for r in sel])
+        col = {k: _group_mean(nu, [r[k] for r in sel]) for k in
+               ("Z", "Z_nr", "Z_step", "N", "G", "converged")}
+        u, _, _, c = col["Z"]
+        for k in range(u.size):
+            m = {key: (v[1][k], v[2][k]) for key, v in col.items()}
+            tab.append([_f(mu, 2), size, _f(u[k], 3), int(c[k]), _pm(*m["Z"], 2),
+                        _f(m["Z_nr"][0], 2), _pm(*m["Z_step"], 2), _pm(*m["N"]),
+                        _pm(*m["G"]),
+                        f"{int(round(m['converged'][0] * c[k]))}/{int(c[k])}"])
+    md.append(_md_table(["mu", "size", "nu", "seeds", "Z", "Z_nr", "Z after step", "N",
+                         "G", "converged"], tab))
+    md.append("")
+    md.append("### Fits")
+    md.append("")
+    md.append("Power law (paper): Z = A (nu - nu_c)^alpha above nu_c, 0 below, fitted to "
+              "every point (grid search, then curve_fit); errors: fit covariance / "
+              "bootstrap std. Jump form (SPEC §7): Z = Z_c + A (nu - nu_c)^alpha above "
+              "nu_c, 0 below; the data only bracket its nu_c between two sampled nu "
+              "(covariance error = half the bracket). The bootstrap resamples seeds within "
+              "each nu (or points, with one seed). Paper: nu_c(0) = 0.83 ± 0.01, alpha_0 "
+              "= 0.5 ± 0.1; nu_c(0.5) = 0.805 ± 0.01, alpha_0.5 = 0.3 ± 0.05.")
+    md.append("")
+    ft = []
+    order = sorted(fits.items(), key=lambda kv: (kv[0][0], str(kv[0][1])))
+    for (mu, size), e in order:
+        ref = PAPER["static"].get(round(mu, 6), {})
+        ft.append([_f(mu, 2), size, f"{e['n']} ({e['n_nu']} nu, {e['seeds']} seeds)"] +
+                  _fit_cells(e)[:2] +
+                  [_pm(ref["nu_c"][0], ref["nu_c"][1], 3) if ref else "–",
+                   _pm(ref["alpha"][0], ref["alpha"][1], 2) if ref else "–"] +
+                  _fit_cells(e)[2:] +
+                  [(f"{_f(e['N_prop'][0], 3)} (R² {_f(e['N_prop'][2], 2)})"
+                    if "N_prop" in e else "–"),
+                   f"{_f(e['G_prop'][0], 4)} (R² {_f(e['G_prop'][2], 2)})"])
+    md.append(_md_table(
+        ["mu", "size", "points", "nu_c (cov / boot)", "alpha (cov / boot)", "paper nu_c",
+         "paper alpha", "jump nu_c (bracket) / boot", "jump Z_c", "jump alpha",
+         "N = c Z (nu-nu_c): c", "G = b Z: b"], ft))
+    md.append("")
+    md.append("The same fits of the other coordination measures (Z after the step strain's "
+              "relaxation; Z_nr without rattlers):")
+    md.append("")
+    at = []
+    for (mu, size), e in order:
+        for k, ek in e.get("alt", {}).items():
+            at.append([_f(mu, 2), size, k] + _fit_cells(ek))
+    md.append(_md_table(["mu", "size", "measure", "nu_c (cov / boot)", "alpha (cov / boot)",
+                         "jump nu_c (bracket) / boot", "jump Z_c", "jump alpha"], at))
+    md.append("")
+    nc = [r for r in rows if not r["converged"]]
+    if nc:
+        md.append(f"{len(nc)} static run(s) did not reach the relaxation threshold "
+                  "(`converged = false`): " + ", ".join(f"`{_label(r['path'])}`"
+                                                        for r in nc[:10]))
+        md.append("")
+    loose = [r for r in rows if np.isfinite(r["Z_step"]) and r["Z"] > 0.5 and
+             r["Z_step"] < 0.1 * r["Z"]]
+    if loose:
+        md.append(f"{len(loose)} static run(s) end relax with Z > 0.5 but lose almost all "
+                  "their contacts in the step strain (contacts of vanishing overlap in an "
+                  "unjammed packing, Z_nr = 0, N ≈ 0): " +
+                  ", ".join(f"`{_label(r['path'])}` (Z {r['Z']:.2f} -> "
+                            f"{r['Z_step']:.2f}, N {r['N']:.1e})" for r in loose[:8]))
+        md.append("")
+    neg = [r for r in rows if np.isfinite(r["G"]) and r["G"] < 0 and r["Z_nr"] > 0]
+    if neg:
+        md.append(f"{len(neg)} rigid packing(s) (Z_nr > 0) with G < 0, i.e. the step's "
+                  "stress change is below the relaxation's residual stress (relax deeper, "
+                  "`ke_threshold`): " + ", ".join(f"`{_label(r['path'])}` "
+                                                  f"(G {r['G']:.3g})" for r in neg[:8]))
+        md.append("")
+    return md

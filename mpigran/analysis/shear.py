@@ -1,0 +1,280 @@
+"""Fig. 1 (CVBC force chains), Fig. 3 (CVBC series and spectra), Fig. 4 (CFBC steady
+<nu>, <Z> against N, and the CFBC force chains)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .loading import PAPER, _shear_rows, _steady
+from .plotting import (_contact_runs, _draw_packing, _mu_color, _new_figure, _save,
+                       _wall_positions)
+from .tables import cfbc_points
+
+
+def fig_force_chains(runs, out_dir, notes):
+    """Fig. 1 from the CVBC run with contacts closest to the paper's nu = 0.80."""
+    cands = [(abs(r.series["nu"][frames[0][1]] - 0.80), r, frames)
+             for r, frames in _contact_runs(runs, "shear_cvbc") if len(frames) >= 2]
+    if not cands:
+        notes.append("Fig. 1 skipped: no CVBC run with at least two shear-stage snapshots "
+                     "saved with contacts (`[output] contacts = true`, `snapshot_every`).")
+        return None, None
+    cands.sort(key=lambda c: c[0])
+    _, info, frames = cands[0]
+    s = info.series
+    zs = np.array([s["Z"][k] for _, k in frames])
+    jam, loose = frames[int(np.argmax(zs))], frames[int(np.argmin(zs))]
+    snaps = [info.run.snapshot(jam[0]), info.run.snapshot(loose[0])]
+    fns = np.concatenate([sn["fn"][sn["fn"] > 0] for sn in snaps])
+    fn_ref = float(np.max(fns)) if fns.size else 1.0
+    fig = _new_figure(12, 6.2)
+    axes = fig.subplots(1, 2)
+    counts = []
+    labels = ("t1: jammed", "t2: loose")
+    for ax, (step, k), snap, lab in zip(axes, (jam, loose), snaps, labels):
+        walls = _wall_positions(info, k, "shear_cvbc")
+        if walls is None:
+            notes.append("Fig. 1 skipped: the run has no /walls.")
+            return None, None
+        title = (f"({lab}) step {step}, strain {s['strain'][k]:.3f}: Z = {s['Z'][k]:.2f}, "
+                 f"sigma = {s['sigma'][k]:.2e}, N = {s['N'][k]:.2e}")
+        counts.append(_draw_packing(ax, snap, walls, fn_ref, title))
+    v = info.result("shear_cvbc")[1].get("velocity", float("nan"))
+    fig.suptitle(f"Force chains, CVBC {info.size_label}, mu = {info.mu:g}, "
+                 f"nu = {s['nu'][jam[1]]:.3f}, v = {v:g} "
+                 f"(line width ∝ fn, max fn = {fn_ref:.2e})", fontsize=10)
+    fig.tight_layout()
+    path = _save(fig, Path(out_dir) / "fig1_force_chains.png")
+    meta = {"run": info.path, "jammed": (jam[0], float(s["Z"][jam[1]]), counts[0]),
+            "loose": (loose[0], float(s["Z"][loose[1]]), counts[1]),
+            "n_snapshots": len(frames), "fn_max": fn_ref}
+    return path, meta
+
+
+def fig_cvbc(runs, table, spectra, out_dir, notes):
+    if not table:
+        notes.append("Fig. 3 skipped: no CVBC shear runs.")
+        return None
+    by_run = {r.path: r for r in runs}
+    nus = sorted({round(row["nu_mean"], 3) for row in table})
+    velocities = sorted({row["velocity"] for row in table})
+    several_v = any(len({row["velocity"] for row in table if round(row["nu_mean"], 3) == n})
+                    > 1 for n in nus)
+    nrow = len(nus) + (1 if several_v else 0)
+    fig = _new_figure(15, 3.0 * nrow + 0.6)
+    axes = np.atleast_2d(fig.subplots(nrow, 3, squeeze=False))
+    cmap = {v: c for v, c in zip(velocities, ("k", "tab:orange", "tab:purple", "tab:cyan",
+                                              "tab:olive"))}
+    for i, n in enumerate(nus):
+        aZ, aS, aP = axes[i]
+        for row in [t for t in table if round(t["nu_mean"], 3) == n]:
+            r = by_run[row["path"]]
+            mask, _, _ = _shear_rows(r, "shear_cvbc")
+            s = r.series
+            col = cmap.get(row["velocity"], "k")
+            lab = f"v = {row['velocity']:g}, seed {row['seed']}"
+            aZ.plot(s["strain"][mask], s["Z"][mask], lw=0.6, color=col, label=lab)
+            aS.plot(s["strain"][mask], s["sigma"][mask], lw=0.6, color=col, label=lab)
+            st = s["strain"][_steady(mask)]
+            if st.size:
+                for ax in (aZ, aS):
+                    ax.axvspan(st[0], st[-1], color="0.9", zorder=0)
+            sp = spectra.get(row["path"])
+            if sp is None:
+                aP.text(0.5, 0.5, "no spectrum: sigma is constant\n(or the steady part is "
+                        "too short)" if np.ptp(s["sigma"][mask]) == 0 else
+                        "no spectrum: steady part too short", transform=aP.transAxes,
+                        ha="center", va="center", fontsize=8, color="0.3")
+            else:
+                aP.loglog(sp.f, sp.psd, lw=0.6, color=col, alpha=0.8, label=lab)
+                fb = np.geomspace(*sp.band, 20)
+                aP.loglog(fb, sp.line(fb), "--", color="tab:red" if col == "k" else col,
+                          lw=1.4,
+                          label=f"fit: eta = {sp.eta:.2f} ± {sp.eta_err:.2f}")
+        aZ.set_ylabel("Z")
+        aS.set_ylabel("sigma (shear stress on top wall)")
+        aP.set_ylabel("P_sigma(f)")
+        aZ.set_title(f"nu = {n:.3f}: coordination number", fontsize=9)
+        aS.set_title(f"nu = {n:.3f}: shear stress", fontsize=9)
+        aP.set_title(f"nu = {n:.3f}: spectrum of sigma in the shaded steady part",
+                     fontsize=9)
+        for ax in (aZ, aS):
+            ax.set_xlabel("strain")
+            ax.grid(alpha=0.3)
+        aP.set_xlabel("frequency f (1/t0)")
+        aP.grid(alpha=0.3, which="both")
+        for ax in (aP, aZ):
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=7)
+    if several_v:
+        zero = []
+        for ax, key, name in ((axes[-1][0], "sigma", "<sigma>"), (axes[-1][1], "N", "<N>")):
+            for n in nus:
+                pts = sorted((t["velocity"], t[f"{key}_mean"], t[f"{key}_sem"])
+                             for t in table if round(t["nu_mean"], 3) == n)
+                if len(pts) < 2:
+                    continue
+                v, m, e = map(np.array, zip(*pts))
+                pos = m > 0
+                if not pos.all():
+                    zero.append(f"{name} at nu = {n:.3f}, v = "
+                                + ", ".join(f"{x:g}" for x in v[~pos]))
+                if pos.sum() >= 1:
+                    line = ax.errorbar(v[pos], m[pos], yerr=e[pos], fmt="o-", ms=4,
+                                       capsize=2, label=f"nu = {n:.3f}")
+                    if pos.sum() >= 2:   # a v^2 guide through the slowest point
+                        vv = np.geomspace(v[pos][0], v[pos][-1], 10)
+                        ax.plot(vv, m[pos][0] * (vv / vv[0]) ** 2, ":",
+                                color=line[0].get_color(), lw=0.9)
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_xlabel("shear velocity v")
+            ax.set_ylabel(name)
+            ax.set_title(f"{name} against v (dotted: ∝ v^2 from the slowest run)", fontsize=9)
+            ax.grid(alpha=0.3, which="both")
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=7)
+        axes[-1][2].set_visible(False)
+        if zero:
+            notes.append("Fig. 3: zero mean stress (not on the log axes): " +
+                         "; ".join(zero))
+    else:
+        notes.append("Fig. 3: one shear velocity per solid fraction, so no mean-stress "
+                     "against velocity panel.")
+    fig.suptitle("CVBC shear (h fixed, top wall at velocity v); shaded: steady part "
+                 "(second half) used for means and spectra", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, Path(out_dir) / "fig3_cvbc.png")
+
+
+def fig_cfbc(table, fits, out_dir, notes):
+    if not table:
+        notes.append("Fig. 4 skipped: no CFBC shear runs.")
+        return None
+    fig = _new_figure(12, 6.0)
+    axn, axz = fig.subplots(1, 2)
+    groups = sorted({(t["mu"], t["velocity"]) for t in table})
+    markers = ["o", "s", "^", "D", "v"]
+    for g, (mu, v) in enumerate(groups):
+        sel = sorted((t for t in table if (t["mu"], t["velocity"]) == (mu, v)),
+                     key=lambda t: t["N_applied"])
+        col = _mu_color(mu)
+        ls = "-" if v == min(t["velocity"] for t in table) else "--"
+        mk = markers[g % len(markers)]
+        pts = cfbc_points(sel)
+        n_runs = max(p["runs"] for p in pts)
+        kw = dict(fmt=mk + ls, color=col, ms=5, capsize=3, lw=0.9,
+                  label=f"mu = {mu:g}, v = {v:g}" +
+                        (f" (mean of up to {n_runs} runs)" if n_runs > 1 else ""))
+        N = np.array([p["N"] for p in pts])
+        bad = np.array([not p["steady"] for p in pts])
+        for ax, key in ((axn, "nu"), (axz, "Z")):
+            y = np.array([p[key + "_mean"] for p in pts])
+            ax.errorbar(N, y, yerr=[p[key + "_std"] for p in pts], **kw)
+            if n_runs > 1:     # the single runs, faint
+                ax.plot([t["N_applied"] for t in sel], [t[key + "_mean"] for t in sel],
+                        mk, color=col, ms=3, alpha=0.35, zorder=1)
+            if bad.any():      # most runs not steady in the averaging window: white dot
+                ax.plot(N[bad], y[bad], mk, color="w", ms=2.5, zorder=5)
+    # keep the critical range readable: far-decompacted layers go to the bottom edge
+    nu_all = np.array([t["nu_mean"] for t in table])
+    lo = min(0.76, float(np.nanmin(nu_all[nu_all > 0.7])) - 0.01) if (nu_all > 0.7).any() \
+        else None
+    if lo is not None and (nu_all < lo).any():
+        axn.set_ylim(lo, max(0.87, float(np.nanmax(nu_all)) + 0.01))
+        for t in table:
+            if t["nu_mean"] < lo:
+                axn.annotate(f"<nu> = {t['nu_mean']:.2f}", (t["N_applied"], lo),
+                             xytext=(t["N_applied"], lo + 0.012), ha="center", fontsize=7,
+                             arrowprops=dict(arrowstyle="->", color="0.3"))
+    mus = sorted({t["mu"] for t in table})
+    for mu in mus:
+        ref = PAPER["cfbc_nu_c"].get(round(mu, 6))
+        if ref is not None:
+            axn.axhline(ref, color=_mu_color(mu), ls=":", lw=0.9,
+                        label=f"paper nu_c(mu={mu:g}) = {ref}")
+        for key in ((mu, "all"), (mu, "24x24"), (mu, "12x12")):
+            if key in fits and "power" in fits[key]:
+                axn.axhline(fits[key]["power"].nu_c, color=_mu_color(mu), ls="-.", lw=0.8,
+                            label=f"static fit nu_c(mu={mu:g}, {key[1]}) = "
+                                  f"{fits[key]['power'].nu_c:.3f}")
+                break
+    pn = [p for p in PAPER["cfbc"]]
+    axn.errorbar([p[2] for p in pn], [p[3] for p in pn], yerr=[p[4] for p in pn], fmt="*",
+                 color="0.3", ms=9, mfc="none", capsize=3, label="paper (mu=0.5, v=1e-4)")
+    axz.errorbar([p[2] for p in pn], [p[5] for p in pn], yerr=[p[6] for p in pn], fmt="*",
+                 color="0.3", ms=9, mfc="none", capsize=3, label="paper (mu=0.5, v=1e-4)")
+    for ax, lab, t in ((axn, "steady <nu> (± std)", "(a) steady solid fraction"),
+                       (axz, "steady <Z> (± std)", "(b) coordination number")):
+        ax.set_xscale("log")
+        ax.set_xlabel("applied normal stress N")
+        ax.set_ylabel(lab)
+        ax.set_title(t, fontsize=10)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)
+    fig.suptitle("CFBC shear: the layer's own solid fraction (second half of the stage; "
+                 "white dot: most runs still drifting in that window)", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, Path(out_dir) / "fig4_cfbc.png")
+
+
+def fig_cfbc_chains(runs, out_dir, notes, targets=(1e-6, 1e-3)):
+    """Fig. 4 (c): force chains of the steady CFBC layer at the lowest velocity and the
+    applied stresses ``targets`` (mu = 0.5 preferred), one panel each, titled with the
+    run's steady <nu> and <Z>. The snapshot drawn is the steady one whose Z is nearest
+    the run's <Z>; line widths are scaled to each panel's largest force (the forces
+    differ by the ratio of the applied stresses)."""
+    cands = []
+    for r, frames in _contact_runs(runs, "shear_cfbc"):
+        _, idx, res = _shear_rows(r, "shear_cfbc")
+        if not frames and "fn" in (r.run.final or {}) and r.series["stage"][-1] == idx:
+            frames = [(None, r.series["step"].size - 1)]   # a short run: its final state
+        n_app = float(r.stage(idx).get("normal_stress", np.nan))
+        if frames and res and np.isfinite(n_app) and n_app > 0:
+            cands.append((r, frames, res, n_app))
+    if not cands:
+        notes.append("Fig. 4 force chains skipped: no CFBC run with shear-stage snapshots "
+                     "saved with contacts (`[output] contacts = true`, `snapshot_every`).")
+        return None, []
+    mus = {round(c[0].mu, 6) for c in cands}
+    mu = 0.5 if 0.5 in mus else sorted(mus)[-1]
+    cands = [c for c in cands if round(c[0].mu, 6) == mu]
+    v_min = min(float(c[2].get("velocity", np.inf)) for c in cands)
+    cands = [c for c in cands if float(c[2].get("velocity", np.inf)) == v_min]
+    chosen = []
+    for n_t in targets:
+        best = min(cands, key=lambda c: abs(np.log10(c[3] / n_t)))
+        if abs(np.log10(best[3] / n_t)) <= 0.5 and best not in chosen:
+            chosen.append(best)
+    if not chosen:
+        notes.append("Fig. 4 force chains skipped: no CFBC run with snapshots near N = " +
+                     ", ".join(f"{t:g}" for t in targets) + ".")
+        return None, []
+    fig = _new_figure(6.0 * len(chosen), 6.4)
+    axes = np.atleast_1d(fig.subplots(1, len(chosen)))
+    meta = []
+    for ax, (info, frames, res, n_app) in zip(axes, chosen):
+        s = info.series
+        z_mean = float(res.get("Z_mean", np.nan))
+        step, k = min(frames, key=lambda f: abs(s["Z"][f[1]] - z_mean))
+        snap = info.run.final if step is None else info.run.snapshot(step)
+        step = int(s["step"][k]) if step is None else step
+        fn = snap["fn"][snap["fn"] > 0]
+        fn_ref = float(fn.max()) if fn.size else 1.0
+        walls = _wall_positions(info, k, "shear_cfbc")
+        if walls is None:
+            notes.append("Fig. 4 force chains skipped: the run has no /walls.")
+            return None, []
+        nu_mean = float(res.get("nu_mean", np.nan))
+        title = (f"N = {n_app:g}: <nu> = {nu_mean:.3f}, <Z> = {z_mean:.2f}\n"
+                 f"drawn: strain {s['strain'][k]:.2f}, nu = {s['nu'][k]:.3f}, "
+                 f"Z = {s['Z'][k]:.2f}, max fn = {fn_ref:.1e}")
+        n_loaded = _draw_packing(ax, snap, walls, fn_ref, title)
+        meta.append({"run": info.path, "N": n_app, "nu_mean": nu_mean, "Z_mean": z_mean,
+                     "step": int(step), "Z": float(s["Z"][k]), "contacts": n_loaded})
+    fig.suptitle(f"Force chains in the steady CFBC layer, {chosen[0][0].size_label}, "
+                 f"mu = {mu:g}, v = {v_min:g} (line width ∝ fn / panel's max fn)",
+                 fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    return _save(fig, Path(out_dir) / "fig4_cfbc_chains.png"), meta

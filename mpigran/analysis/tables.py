@@ -1,0 +1,113 @@
+"""Per-run tables: static points (end of relax, step strain) and shear runs (steady
+means, drift), and the CFBC runs grouped by applied normal stress."""
+from __future__ import annotations
+
+import numpy as np
+
+from .loading import _shear_rows
+
+
+Z_VARIANTS = {
+    "Z": "Z at the end of relax (SPEC §7)",
+    "Z_step": "Z after the step strain's relaxation",
+    "Z_nr": "Z_nr (rattlers removed), end of relax",
+}
+
+
+def static_table(runs):
+    """Per static run: mu, count, size, seed, nu, Z, Z_nr, N, G, Z_step, converged.
+
+    Z, Z_nr and N are the relaxed state's (SPEC §7: read at the end of relax), N the mean
+    of the top and bottom walls; G is the step strain's (nan when the run has none) and
+    Z_step the coordination at the end of the step strain's own relaxation: in loose
+    packings the relax stage can end with many contacts of vanishing overlap that the
+    small kick of the step opens (see the report notes)."""
+    rows = []
+    for r in runs:
+        if "static" not in r.kinds:
+            continue
+        _, rel = r.result("relax")
+        _, ss = r.result("step_strain", last=False)
+        src = rel or ss
+        if src is None:
+            continue
+        n_top, n_bot = src.get("N", np.nan), src.get("N_bottom", np.nan)
+        rows.append({
+            "path": r.path, "mu": r.mu, "count": r.count, "size": r.size_label,
+            "seed": r.seed, "nu": float(src.get("nu", np.nan)),
+            "Z": float(src.get("Z", np.nan)), "Z_nr": float(src.get("Z_nr", np.nan)),
+            "N": float(np.nanmean([n_top, n_bot])),
+            "G": float(ss.get("G", np.nan)) if ss else np.nan,
+            "Z_step": float(ss.get("Z", np.nan)) if ss else np.nan,
+            "converged": bool(src.get("converged", True)) and
+                         bool(ss.get("converged", True) if ss else True),
+        })
+    return rows
+
+
+def _group_mean(nu, y, decimals=6):
+    """Mean, std (over seeds) and count of y at each distinct nu."""
+    nu = np.asarray(nu, float)
+    y = np.asarray(y, float)
+    key = np.round(nu, decimals)
+    u = np.unique(key)
+    m = np.array([np.nanmean(y[key == k]) if np.isfinite(y[key == k]).any() else np.nan
+                  for k in u])
+    s = np.array([np.nanstd(y[key == k]) if np.isfinite(y[key == k]).any() else np.nan
+                  for k in u])
+    c = np.array([np.isfinite(y[key == k]).sum() for k in u])
+    return u, m, s, c
+
+
+def shear_table(runs, kind):
+    """One row per run of a shear kind: nu (CVBC: the box's), v, N applied, steady means."""
+    rows = []
+    for r in runs:
+        if kind not in r.kinds:
+            continue
+        mask, idx, res = _shear_rows(r, kind)
+        st = r.stage(idx)
+        row = {"path": r.path, "name": r.name, "mu": r.mu, "size": r.size_label,
+               "seed": r.seed, "velocity": float(res.get("velocity", st.get("velocity",
+                                                                             np.nan))),
+               "N_applied": float(st.get("normal_stress", np.nan)),
+               "steps": int(res.get("steps", 0))}
+        for k in ("nu", "Z", "Z_nr", "N", "sigma", "h", "kinetic_energy"):
+            for suf in ("mean", "std", "sem"):
+                row[f"{k}_{suf}"] = float(res.get(f"{k}_{suf}", np.nan))
+        s = r.series
+        if mask is not None and mask.any():
+            nu = s["nu"][mask]
+            row["strain_end"] = float(s["strain"][mask][-1])
+            row["nu_start"], row["nu_min"], row["nu_max"] = (float(nu[0]), float(nu.min()),
+                                                            float(nu.max()))
+            # drift of nu across the steady window: last quarter minus third quarter
+            q = nu.size // 4
+            row["nu_drift"] = float(nu[3 * q:].mean() - nu[2 * q:3 * q].mean()) \
+                if q >= 2 else float("nan")
+            row["steady"] = bool(np.isfinite(row["nu_drift"]) and
+                                 abs(row["nu_drift"]) <= max(3 * row["nu_sem"], 2e-3))
+        rows.append(row)
+    return rows
+
+
+def cfbc_points(rows):
+    """CFBC runs of one (mu, v) grouped by applied N: the mean over runs of <nu> and <Z>,
+    the mean within-run standard deviation (the paper's error bars: the fluctuation of
+    the steady layer), the standard deviation of the run means, and whether at least
+    half of the runs were steady in their averaging window."""
+    by_n = {}
+    for t in rows:
+        by_n.setdefault(t["N_applied"], []).append(t)
+    out = []
+    for n_app in sorted(by_n):
+        ts = by_n[n_app]
+        n_steady = sum(bool(t.get("steady", False)) for t in ts)
+        p = {"N": n_app, "runs": len(ts), "steady": 2 * n_steady >= len(ts)}
+        for key in ("nu", "Z"):
+            m = np.array([t[key + "_mean"] for t in ts])
+            p[key + "_mean"] = float(m.mean())
+            p[key + "_std"] = float(np.mean([t[key + "_std"] for t in ts]))
+            p[key + "_spread"] = float(m.std(ddof=1)) if m.size > 1 else float("nan")
+        out.append(p)
+    return out
