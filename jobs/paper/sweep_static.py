@@ -7,11 +7,13 @@ fraction, for mu = 0 and 0.5, 12x12 and 24x24 grains, several seeds; then the re
 
 Resumable: points whose run.h5 has a /results/<i>_step_strain group are skipped.
 
-Both relaxations stop at a kinetic energy per grain of 1e-20 (``--ke-threshold``), not
-the scene default 1e-14: at 1e-14 the residual shear stress of a relaxed frictionless
-packing (~4e-7) exceeds the stress of the step itself (G eps ~ 3e-7 at eps = 1e-5), and
-G came out negative for a dense frictionless packing (nu = 0.90: -0.042 at 1e-14, +0.117
-at 1e-20). The deeper threshold costs about twice the relaxation steps.
+Each point uses the scene's end rules: relax stops at the default kinetic energy per
+grain (1e-14, SPEC §7); each held-wall phase of step_strain stops when that kinetic energy
+test holds and the wall stress has stopped drifting (SPEC §8), which makes G right at the
+default threshold. ``--ke-threshold E`` overrides the threshold of both relaxations
+(``stages.1`` and ``stages.2``) for explicit use, e.g. 1e-20, which this sweep needed while
+step_strain ended on kinetic energy alone (the residual shear stress of a relaxed
+frictionless packing at 1e-14, ~4e-7, exceeded the step's own G eps ~ 3e-7 at eps = 1e-5).
 """
 import os
 import sys
@@ -37,19 +39,17 @@ REDUCED = {
 }
 
 
-KE_THRESHOLD = 1e-20
-
-
-def point(nu, mu, n_side, seed, ke_threshold=KE_THRESHOLD):
+def point(nu, mu, n_side, seed, ke_threshold=None):
+    """One static point; ``ke_threshold`` (None: the scene's) ends both relaxations."""
+    ke = [] if ke_threshold is None else [f"stages.1.ke_threshold={ke_threshold}",
+                                          f"stages.2.ke_threshold={ke_threshold}"]
     return Point(name=f"n{n_side}_mu{fmt(mu)}_nu{nu:.3f}_s{seed}", scene=SCENE,
                  overrides=[f"grains.n_side={n_side}", f"grains.seed={seed}",
-                            f"contact.mu={mu}", f"box.solid_fraction={nu}",
-                            f"stages.1.ke_threshold={ke_threshold}",
-                            f"stages.2.ke_threshold={ke_threshold}"],
+                            f"contact.mu={mu}", f"box.solid_fraction={nu}", *ke],
                  done="step_strain")
 
 
-def points(spec, ke_threshold=KE_THRESHOLD):
+def points(spec, ke_threshold=None):
     # big boxes first, so the pool does not end on one long run
     return [point(nu, mu, n, s, ke_threshold) for n in sorted(spec["n_side"], reverse=True)
             for mu in spec["mu"] for nu in spec["nu"] for s in spec["seeds"]]
@@ -61,8 +61,9 @@ def main(argv=None):
     ap.add_argument("--mu", type=float, nargs="+", help="friction coefficients (override)")
     ap.add_argument("--n-side", type=int, nargs="+", help="box sizes (override)")
     ap.add_argument("--seeds", type=int, nargs="+", help="seeds (override)")
-    ap.add_argument("--ke-threshold", type=float, default=KE_THRESHOLD,
-                    help=f"kinetic energy per grain ending both relaxations ({KE_THRESHOLD})")
+    ap.add_argument("--ke-threshold", type=float, default=None,
+                    help="kinetic energy per grain ending both relaxations (default: the "
+                         "scene's)")
     args = ap.parse_args(argv)
     spec = dict(REDUCED if args.reduced else FULL)
     for key, val in (("nu", args.nu), ("mu", args.mu), ("n_side", args.n_side),

@@ -1,28 +1,62 @@
 """What the paper's sweep drivers share: run points (one scene + overrides each) in a small
-pool of serial runs, skip the finished ones, continue interrupted ones from their
-checkpoint, then call ``mpigran.analysis.report``.
+pool of serial runs, or one point per call (``--point K``, a Slurm array task), skip the
+finished ones, continue interrupted ones from their checkpoint, then call
+``mpigran.analysis.report`` (``--report-only``: only that).
 
 A point is finished when its run.h5 holds the result group of its last stage
 (``/results/<i>_<type>``), so a killed sweep restarted with the same command redoes only
-what is missing. A point being run holds ``driver.lock`` (host and pid) in its
-directory, so two drivers on one sweep directory never run the same point at once; a
-lock whose process is gone (same host) is taken over. Each run is serial (one rank); the pool runs ``--workers`` of them at
-once as separate processes (``python -m mpigran run ... --quiet``), which inherit the
-driver's niceness: start a sweep with ``nice -n 19`` on a shared machine.
+what is missing. Each run is serial (one rank); the pool runs ``--workers`` of them at once
+as separate processes (``python -m mpigran run ...``), which inherit the driver's niceness:
+start a sweep with ``nice -n 19`` on a shared machine. A run's stdout and stderr are
+appended to ``driver.log`` in the point's directory, each attempt headed by a line with the
+date, the host and the command. SIGTERM to the driver is passed on to its runs, which
+write their checkpoint and stop; the driver then exits 143.
+
+A point being run holds ``driver.lock`` in its directory, a small JSON (host, pid, start
+and heartbeat times, the Slurm job ids if any) whose heartbeat the holder refreshes every
+``HEARTBEAT_EVERY`` seconds, so two drivers on one sweep directory never run the same
+point at once. Another driver takes a lock over when its holder is a process of this host
+that is gone, when its heartbeat is older than ``--stale-after`` seconds (default 300), when
+it belongs to the same Slurm job or array task at another restart count (a requeued task),
+or when ``squeue`` reports its Slurm job as not running; otherwise it skips the point.
+Taking over is race-free: claimants of one stale lock go through an O_EXCL file named
+after that lock, and only the one that creates it replaces the lock.
 """
 from __future__ import annotations
 
 import argparse
+import datetime
 import errno
+import hashlib
+import json
 import os
+import shlex
+import shutil
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+import uuid
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+
+LOCK = "driver.lock"
+LOG = "driver.log"
+HEARTBEAT_EVERY = 30.0       # seconds between heartbeats of a running point's lock
+STALE_AFTER = 300.0          # a heartbeat older than this: the holder is gone
+SQUEUE_TIMEOUT = 10.0        # seconds: squeue never holds a driver up longer
+SLURM_KEYS = ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID",
+              "SLURM_RESTART_COUNT")
+# squeue states in which a job's processes may still be running
+SLURM_ALIVE = {"RUNNING", "COMPLETING", "CONFIGURING", "SUSPENDED", "STOPPED", "SIGNALING",
+               "STAGE_OUT", "RESIZING", "RESV_DEL_HOLD"}
+EXIT_STOPPED = 143           # 128 + SIGTERM, as mpigran run
+EXIT_HELD = 75               # --point: the point is being run by another driver (EX_TEMPFAIL)
+HELD = "running in another driver, skipped"
 
 
 @dataclass
@@ -42,6 +76,10 @@ class Point:
         return [f'name="{self.name}"'] + list(self.overrides)
 
 
+class Stopped(Exception):
+    """A run stopped by SIGTERM (its checkpoint kept for the next attempt)."""
+
+
 def finished(out_dir, done):
     """True when out_dir/run.h5 has a ``/results/<i>_<done>`` group."""
     if not os.path.isfile(os.path.join(out_dir, "run.h5")):
@@ -58,8 +96,8 @@ def _command(point, root):
     ckpt = os.path.join(out, "checkpoint.h5")
     cmd = [sys.executable, "-m", "mpigran", "run"]
     if os.path.isfile(ckpt) and os.path.isfile(os.path.join(out, "run.h5")):
-        return cmd + ["--restart", ckpt, "--quiet"], "continued"
-    cmd += [os.path.join(HERE, point.scene), "--out", out, "--quiet"]
+        return cmd + ["--restart", ckpt], "continued"
+    cmd += [os.path.join(HERE, point.scene), "--out", out]
     for o in point.all_overrides():
         cmd += ["--set", o]
     return cmd, "started"
@@ -78,8 +116,67 @@ def run_in_process(point, root):
         sim.close()
 
 
-LOCK = "driver.lock"
+# ---------------------------------------------------------------- SIGTERM, run attempts
 
+_stop = threading.Event()
+_children = set()            # live mpigran runs (set.add/discard/list() hold the GIL)
+
+
+def _on_sigterm(signum, frame):
+    _stop.set()
+    for p in list(_children):
+        try:
+            p.send_signal(signal.SIGTERM)
+        except OSError:
+            pass
+
+
+def _install_sigterm():
+    try:
+        signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:
+        pass      # not the main thread
+
+
+def _slurm_ids(env=None):
+    env = os.environ if env is None else env
+    return {k: env[k] for k in SLURM_KEYS if env.get(k)}
+
+
+def _attempt(cmd, out):
+    """Run cmd with its stdout and stderr appended to out/driver.log under a header line;
+    returns (exit status, the last line the run wrote)."""
+    if _stop.is_set():
+        raise Stopped("SIGTERM before the run started")
+    path = os.path.join(out, LOG)
+    slurm = " ".join(f"{k}={v}" for k, v in _slurm_ids().items())
+    now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    with open(path, "ab") as log:
+        log.write(f"=== {now} {socket.gethostname()} pid {os.getpid()}"
+                  f"{' ' + slurm if slurm else ''}: {shlex.join(cmd)}\n".encode())
+        log.flush()
+        start = log.tell()
+        p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                             stdin=subprocess.DEVNULL, env=env)
+        _children.add(p)
+        if _stop.is_set():          # SIGTERM between the check above and the start
+            p.send_signal(signal.SIGTERM)
+        try:
+            rc = p.wait()
+        finally:
+            _children.discard(p)
+    with open(path, "rb") as log:
+        log.seek(start)
+        lines = [ln for ln in log.read().decode(errors="replace").splitlines() if ln.strip()]
+    return rc, (lines[-1].strip() if lines else "(no output)")
+
+
+def _stopped(rc):
+    return rc in (EXIT_STOPPED, -signal.SIGTERM)
+
+
+# ------------------------------------------------------------------------- the lock
 
 def _alive(pid):
     try:
@@ -89,49 +186,252 @@ def _alive(pid):
     return True
 
 
-def claim(out):
-    """Take out/driver.lock; False if a live driver holds it. A lock left by a process
-    of this host that is gone is taken over; one of another host is respected."""
-    path = os.path.join(out, LOCK)
-    me = f"{socket.gethostname()} {os.getpid()}"
-    for _ in range(2):
+def read_lock(path):
+    """The lock at path as a dict (``token`` identifies it), None if there is none. An
+    old-format lock ("host pid") has its file's mtime as heartbeat."""
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+        mtime = os.stat(path).st_mtime
+    except FileNotFoundError:
+        return None
+    text = raw.decode(errors="replace")
+    try:
+        info = json.loads(text)
+        if isinstance(info, dict) and "host" in info and "pid" in info:
+            info.setdefault("heartbeat", mtime)
+            info.setdefault("token", hashlib.sha1(raw).hexdigest())
+            return info
+    except ValueError:
+        pass
+    words = text.split()
+    token = "old:" + hashlib.sha1(raw).hexdigest()
+    if len(words) == 2 and words[1].lstrip("-").isdigit():
+        return {"host": words[0], "pid": int(words[1]), "heartbeat": mtime, "token": token,
+                "old_format": True}
+    return {"host": None, "pid": -1, "heartbeat": mtime, "token": token, "unreadable": True}
+
+
+def _squeue_state(job_id):
+    """"running", "gone" or None (unknown: no squeue, it failed or hung)."""
+    if not shutil.which("squeue"):
+        return None
+    try:
+        r = subprocess.run(["squeue", "-h", "-j", str(job_id), "-o", "%T"],
+                           capture_output=True, text=True, timeout=SQUEUE_TIMEOUT,
+                           stdin=subprocess.DEVNULL)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if r.returncode != 0:
+        # a job the controller no longer knows; anything else (controller down) is unknown
+        return "gone" if "invalid job id" in r.stderr.lower() else None
+    states = r.stdout.split()
+    return "running" if any(s in SLURM_ALIVE for s in states) else "gone"
+
+
+def takeover_reason(info, stale_after=STALE_AFTER, now=None, env=None):
+    """Why the lock ``info`` (from read_lock) may be taken over, or None to respect it."""
+    now = time.time() if now is None else now
+    age = now - float(info.get("heartbeat", now))
+    if info.get("unreadable"):
+        # a lock being written is complete within milliseconds
+        return "unreadable lock" if age > 5 else None
+    host, pid = info.get("host"), int(info.get("pid", -1))
+    if host == socket.gethostname() and not (pid > 0 and _alive(pid)):
+        return f"its holder, pid {pid} of this host, is gone"
+    if info.get("old_format") and host == socket.gethostname():
+        return None     # a live driver of before the heartbeat: it never refreshes
+    if age > stale_after:
+        return f"its heartbeat is {age:.0f} s old"
+    theirs, mine = info.get("slurm") or {}, _slurm_ids(env)
+
+    def task(ids):
+        if ids.get("SLURM_ARRAY_JOB_ID") and ids.get("SLURM_ARRAY_TASK_ID"):
+            return ids["SLURM_ARRAY_JOB_ID"], ids["SLURM_ARRAY_TASK_ID"]
+        return ids.get("SLURM_JOB_ID")
+
+    if task(theirs) and task(theirs) == task(mine):
+        a, b = theirs.get("SLURM_RESTART_COUNT", "0"), mine.get("SLURM_RESTART_COUNT", "0")
+        if a != b:
+            return f"Slurm requeued the task (restart {a} -> {b})"
+        return None                      # this very job (another step of it): respect
+    job = theirs.get("SLURM_JOB_ID")
+    if job and _squeue_state(job) == "gone":
+        return f"Slurm job {job} is not running"
+    return None
+
+
+def _record(token, start):
+    now = time.time()
+    rec = {"host": socket.gethostname(), "pid": os.getpid(), "start": start,
+           "heartbeat": now, "token": token}
+    slurm = _slurm_ids()
+    if slurm:
+        rec["slurm"] = slurm
+    return rec
+
+
+def _write_tmp(path, rec):
+    tmp = f"{path}.{rec['token']}.{time.monotonic_ns()}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(rec, f)
+    return tmp
+
+
+def _create(path, rec):
+    """Create the lock at path with rec, complete, only if there is none: True if made."""
+    tmp = _write_tmp(path, rec)
+    try:
+        os.link(tmp, path)                   # atomic, never replaces
+        return True
+    except FileExistsError:
+        return False
+    except OSError:                          # a file system without hard links
         try:
             fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
         except FileExistsError:
-            try:
-                host, pid = open(path).read().split()
-                pid = int(pid)
-            except (OSError, ValueError):
-                host, pid = socket.gethostname(), -1     # unreadable: treat as stale
-            if host != socket.gethostname() or (pid > 0 and _alive(pid)):
-                return False
-            try:
-                os.unlink(path)
-            except FileNotFoundError:
-                pass
-            continue
+            return False
         with os.fdopen(fd, "w") as f:
-            f.write(me)
+            json.dump(rec, f)
         return True
-    return False
+    finally:
+        os.unlink(tmp)
 
 
-def release(out):
+def _mutex(path, token):
+    return f"{path}.takeover-{hashlib.sha1(token.encode()).hexdigest()[:16]}"
+
+
+def _hold(mutex):
+    """Create the O_EXCL file ``mutex``: True if this call made it."""
     try:
-        os.unlink(os.path.join(out, LOCK))
-    except FileNotFoundError:
-        pass
+        os.close(os.open(mutex, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+        return True
+    except FileExistsError:
+        try:       # left by a process that died within the few lines it guards: clear it
+            if time.time() - os.stat(mutex).st_mtime > 60:
+                os.unlink(mutex)
+        except FileNotFoundError:
+            pass
+        return False
 
 
-def _run_one(point, root, in_process):
+def _take_over(path, stale, rec, stale_after):
+    """Replace the stale lock ``stale`` by rec; False if another claimant (or the holder's
+    heartbeat) is at it or the lock changed meanwhile. Whoever changes an existing lock
+    holds the O_EXCL file named after that lock's token while doing it."""
+    mutex = _mutex(path, stale["token"])
+    if not _hold(mutex):
+        return False
+    try:
+        cur = read_lock(path)
+        if cur is None:
+            return _create(path, rec)
+        if cur["token"] != stale["token"] or takeover_reason(cur, stale_after) is None:
+            return False
+        os.replace(_write_tmp(path, rec), path)
+        return True
+    finally:
+        os.unlink(mutex)
+
+
+def claim(out, stale_after=STALE_AFTER):
+    """Take out/driver.lock: (token, None) if it was free, (token, why) if a stale lock
+    was taken over, (None, None) if a live driver holds it."""
+    path = os.path.join(out, LOCK)
+    token = uuid.uuid4().hex
+    rec = _record(token, time.time())
+    for attempt in range(6):
+        if attempt:
+            time.sleep(0.02 * attempt)     # another claimant is at it: let it finish
+        if _create(path, rec):
+            return token, None
+        info = read_lock(path)
+        if info is None:
+            continue                         # released meanwhile: try again
+        why = takeover_reason(info, stale_after)
+        if why is None:
+            return None, None
+        if _take_over(path, info, rec, stale_after):
+            who = f"{info.get('host')} pid {info.get('pid')}"
+            return token, f"lock of {who} taken over: {why}"
+    return None, None
+
+
+class Heartbeat:
+    """Refreshes the heartbeat of the lock at path (ours: ``token``) every ``every``
+    seconds from a daemon thread; stops refreshing if the lock is no longer ours."""
+
+    def __init__(self, path, token, every=None):
+        self.path, self.token = path, token
+        self.every = HEARTBEAT_EVERY if every is None else every
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True,
+                                       name=f"heartbeat {os.path.basename(os.path.dirname(path))}")
+        self.thread.start()
+
+    def _run(self):
+        mutex = _mutex(self.path, self.token)
+        while not self.done.wait(self.every):
+            if not _hold(mutex):
+                continue                     # being taken over right now
+            try:
+                cur = read_lock(self.path)
+                if cur is None or cur.get("token") != self.token:
+                    return
+                cur["heartbeat"] = time.time()
+                os.replace(_write_tmp(self.path, cur), self.path)
+            except OSError:
+                pass
+            finally:
+                os.unlink(mutex)
+
+    def stop(self):
+        self.done.set()
+        self.thread.join()
+
+
+def release(out, token=None):
+    """Remove out/driver.lock if it is ours (``token``; None: whoever holds it)."""
+    path = os.path.join(out, LOCK)
+    if token is None:
+        try:
+            os.unlink(path)
+        except FileNotFoundError:
+            pass
+        return
+    mutex = _mutex(path, token)
+    for _ in range(100):
+        if _hold(mutex):
+            break
+        time.sleep(0.01)
+    else:
+        return                      # a take-over that does not end: it is not ours now
+    try:
+        cur = read_lock(path)
+        if cur is not None and cur.get("token") == token:
+            os.unlink(path)
+    finally:
+        os.unlink(mutex)
+
+
+# --------------------------------------------------------------------------- points
+
+def _run_one(point, root, in_process, stale_after=STALE_AFTER):
     out = point.out(root)
     os.makedirs(out, exist_ok=True)
-    if not claim(out):
-        return point, "running in another driver, skipped", 0.0
+    if _stop.is_set():
+        raise Stopped("SIGTERM before the run started")
+    token, why = claim(out, stale_after)
+    if token is None:
+        return point, HELD, 0.0
+    beat = Heartbeat(os.path.join(out, LOCK), token)
     try:
-        return _run_claimed(point, root, in_process)
+        p, how, dt = _run_claimed(point, root, in_process)
+        return p, how + (f" ({why})" if why else ""), dt
     finally:
-        release(out)
+        beat.stop()
+        release(out, token)
 
 
 def _run_claimed(point, root, in_process):
@@ -143,61 +443,102 @@ def _run_claimed(point, root, in_process):
         return point, "finished meanwhile, skipped", 0.0
     if in_process:
         run_in_process(point, root)
-        how = "in-process"
-    else:
+        return point, "in-process", time.monotonic() - t0
+    cmd, how = _command(point, root)
+    rc, tail = _attempt(cmd, out)
+    if rc == 0 and how == "continued" and not finished(out, point.done):
+        rc = -1
+    if rc != 0 and how == "continued" and not _stopped(rc) and not _stop.is_set():
+        # a checkpoint of another scene or a damaged one: start the point afresh
+        for f in ("checkpoint.h5", "run.h5"):
+            try:
+                os.unlink(os.path.join(out, f))
+            except OSError:
+                pass
         cmd, how = _command(point, root)
-        with open(os.path.join(out, "driver.err"), "w") as err:
-            rc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=err).returncode
-        if rc == 0 and how == "continued" and not finished(out, point.done):
-            rc = -1
-        # 143: stopped by SIGTERM after its checkpoint — keep it for the next sweep
-        if rc not in (0, 143) and how == "continued":
-            # a checkpoint of another scene or a damaged one: start the point afresh
-            for f in ("checkpoint.h5", "run.h5"):
-                try:
-                    os.unlink(os.path.join(out, f))
-                except OSError:
-                    pass
-            cmd, how = _command(point, root)
-            with open(os.path.join(out, "driver.err"), "w") as err:
-                rc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=err).returncode
-        if rc != 0:
-            with open(os.path.join(out, "driver.err")) as err:
-                tail = err.read().strip().splitlines()[-1:] or [""]
-            raise RuntimeError(f"{point.name}: mpigran run exited {rc}: {tail[0]}")
+        how = "started afresh (the checkpoint could not be continued)"
+        rc, tail = _attempt(cmd, out)
+    if _stopped(rc) or (rc != 0 and _stop.is_set()):
+        # stopped by SIGTERM after its checkpoint: keep it for the next attempt
+        raise Stopped(f"mpigran run stopped by SIGTERM ({tail})")
+    if rc != 0:
+        raise RuntimeError(f"{point.name}: mpigran run exited {rc}: {tail}")
     return point, how, time.monotonic() - t0
 
 
-def run_points(points, root, workers=2, in_process=False, log=print):
-    """Run every unfinished point; returns (ran, skipped, failed) name lists."""
+def run_points(points, root, workers=2, in_process=False, log=print,
+               stale_after=STALE_AFTER, stopped=None):
+    """Run every unfinished point; returns (ran, skipped, failed) name lists. Points
+    stopped by SIGTERM go to ``stopped`` (a list) if given."""
     os.makedirs(root, exist_ok=True)
     todo = [p for p in points if not finished(p.out(root), p.done)]
     skipped = [p.name for p in points if p not in todo]
     if skipped:
         log(f"{len(skipped)} of {len(points)} points already finished, skipped")
     ran, failed = [], []
+    stopped = [] if stopped is None else stopped
+
+    def outcome(k, p, fut_result):
+        try:
+            _, how, dt = fut_result()
+            ran.append(p.name)
+            log(f"[{k}/{len(todo)}] {p.name}: {how}, {dt:.0f} s")
+        except Stopped as e:
+            stopped.append(p.name)
+            log(f"[{k}/{len(todo)}] {p.name}: stopped, {e}")
+        except Exception as e:  # one bad point must not lose the rest of a sweep
+            failed.append(p.name)
+            log(f"[{k}/{len(todo)}] {p.name}: FAILED {e}")
+
     if in_process or workers <= 1:
         for k, p in enumerate(todo, 1):
-            try:
-                _, how, dt = _run_one(p, root, in_process)
-                ran.append(p.name)
-                log(f"[{k}/{len(todo)}] {p.name}: {how}, {dt:.0f} s")
-            except Exception as e:  # one bad point must not lose the rest of a sweep
-                failed.append(p.name)
-                log(f"[{k}/{len(todo)}] {p.name}: FAILED {e}")
+            outcome(k, p, lambda p=p: _run_one(p, root, in_process, stale_after))
         return ran, skipped, failed
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        futs = {pool.submit(_run_one, p, root, False): p for p in todo}
+        futs = {pool.submit(_run_one, p, root, False, stale_after): p for p in todo}
         for k, fut in enumerate(as_completed(futs), 1):
-            p = futs[fut]
-            try:
-                _, how, dt = fut.result()
-                ran.append(p.name)
-                log(f"[{k}/{len(todo)}] {p.name}: {how}, {dt:.0f} s")
-            except Exception as e:
-                failed.append(p.name)
-                log(f"[{k}/{len(todo)}] {p.name}: FAILED {e}")
+            outcome(k, futs[fut], fut.result)
     return ran, skipped, failed
+
+
+def run_point(points, k, root, in_process=False, stale_after=STALE_AFTER, log=print):
+    """Run point k alone (``--point``): exit status 0 when it is finished, 143 when its
+    run was stopped by SIGTERM, 75 when another driver holds it, 1 on failure, 2 when k
+    is out of range."""
+    if not 0 <= k < len(points):
+        rng = f"0..{len(points) - 1}" if points else "none: the sweep has no points"
+        print(f"--point {k}: out of range ({rng})", file=sys.stderr)
+        return 2
+    p = points[k]
+    if finished(p.out(root), p.done):
+        log(f"[{k}] {p.name}: already finished, skipped")
+        return 0
+    try:
+        _, how, dt = _run_one(p, root, in_process, stale_after)
+    except Stopped as e:
+        log(f"[{k}] {p.name}: stopped, {e}")
+        return EXIT_STOPPED
+    except Exception as e:
+        log(f"[{k}] {p.name}: FAILED {e}")
+        return 1
+    log(f"[{k}] {p.name}: {how}" + ("" if how == HELD else f", {dt:.0f} s"))
+    if how == HELD:
+        return EXIT_HELD
+    return 0 if finished(p.out(root), p.done) else 1
+
+
+def make_report(points, root, report_dir=None):
+    """The report of the sweep's finished points (what a sweep ends with); returns
+    report()'s dict, or None if no point is finished."""
+    done = [p.out(root) for p in points if finished(p.out(root), p.done)]
+    print(f"report: {len(done)} of {len(points)} points finished")
+    if not done:
+        print("report: no finished runs")
+        return None
+    from mpigran.analysis import report
+    res = report(done, report_dir or os.path.join(root, "report"))
+    print(f"report: {len(res['figures'])} figures, {res['summary']}")
+    return res
 
 
 def common_args(description, default_out):
@@ -211,7 +552,18 @@ def common_args(description, default_out):
     ap.add_argument("--report", default=None,
                     help="report directory (default OUT/report)")
     ap.add_argument("--no-report", action="store_true", help="only run the points")
-    ap.add_argument("--list", action="store_true", help="print the points and exit")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--list", action="store_true",
+                      help="print the points, each after its 0-based index K, and exit")
+    mode.add_argument("--count", action="store_true", help="print the number of points and exit")
+    mode.add_argument("--point", type=int, metavar="K",
+                      help="run only point K of --list (e.g. $SLURM_ARRAY_TASK_ID), no report; "
+                           "exit 0 finished, 143 stopped by SIGTERM, 75 held by another driver")
+    mode.add_argument("--report-only", action="store_true",
+                      help="only make the report of the finished points")
+    ap.add_argument("--stale-after", type=float, default=STALE_AFTER, metavar="SECONDS",
+                    help="take over a point's lock whose heartbeat is older than this "
+                         f"(default {STALE_AFTER:.0f})")
     ap.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE",
                     help="a scene override added to every point (repeatable), e.g. "
                          "--set grains.radius_min=0.25")
@@ -221,24 +573,36 @@ def common_args(description, default_out):
 def main_common(args, points):
     if args.extra:
         points = [replace(p, overrides=[*p.overrides, *args.extra]) for p in points]
-    if args.list:
-        for p in points:
-            print(p.name, p.scene, " ".join(p.overrides))
+    if args.count:
+        print(len(points))
         return 0
+    if args.list:
+        try:
+            for k, p in enumerate(points):
+                print(k, p.name, p.scene, " ".join(p.overrides))
+            sys.stdout.flush()
+        except BrokenPipeError:       # --list | head
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+    if args.report_only:
+        return 0 if make_report(points, args.out, args.report) else 1
+    if not args.in_process:
+        _install_sigterm()
+    if args.point is not None:
+        return run_point(points, args.point, args.out, in_process=args.in_process,
+                         stale_after=args.stale_after)
     t0 = time.monotonic()
+    stopped = []
     ran, skipped, failed = run_points(points, args.out, workers=args.workers,
-                                      in_process=args.in_process)
-    print(f"sweep: {len(ran)} ran, {len(skipped)} skipped, {len(failed)} failed "
-          f"in {time.monotonic() - t0:.0f} s")
+                                      in_process=args.in_process,
+                                      stale_after=args.stale_after, stopped=stopped)
+    print(f"sweep: {len(ran)} ran, {len(skipped)} skipped, {len(failed)} failed"
+          + (f", {len(stopped)} stopped by SIGTERM" if stopped else "")
+          + f" in {time.monotonic() - t0:.0f} s")
+    if stopped or _stop.is_set():
+        return EXIT_STOPPED
     if not args.no_report:
-        from mpigran.analysis import report
-        rep = args.report or os.path.join(args.out, "report")
-        done = [p.out(args.out) for p in points if finished(p.out(args.out), p.done)]
-        if done:
-            res = report(done, rep)
-            print(f"report: {len(res['figures'])} figures, {res['summary']}")
-        else:
-            print("report: no finished runs")
+        make_report(points, args.out, args.report)
     return 1 if failed else 0
 
 
