@@ -103,8 +103,14 @@ def series_row(engine, world, stage_index, strain_origin, audit_origin, area):
 
 
 def contact_forces(engine):
-    """(id_i, id_j, fn, ft) of this rank's share of the contacts (for force chains)."""
+    """(id_i, id_j, fn, ft) of this rank's share of the contacts (for force chains), at
+    the state's own velocities. Collective on several ranks: the ghosts' velocities are
+    refreshed first — between steps they are the half-step ones of the last exchange, so
+    the dashpot part of a contact across a strip edge would differ from one rank's —
+    which changes nothing the next step uses (it refreshes them again before its forces)."""
     g, w = engine.grains, engine.walls
+    if engine.domain is not None:
+        engine.domain.forward(engine)
     return _contact_forces(g.G, g.ids, g.n_own, engine.pa, engine.pb, engine.S, engine.wi,
                            engine.wk, engine.WS, w.gx, w.side, w.ids, w.state, engine.prm,
                            engine.prm[K.P_CLAMP] != 0.0)

@@ -4,6 +4,7 @@ Rank 0 writes every file; the other ranks send it their grains sorted by id, so 
 from runs on different rank counts compare directly.
 """
 import json
+import math
 import os
 import shutil
 import signal
@@ -402,6 +403,30 @@ class Simulation:
                        f"initial state and the walls and {losses:.4g} lost: the "
                        f"integration is unstable; reduce run.dt (now {self.engine.dt:.4g})")
 
+    def contact_lag(self):
+        """Steps between a snapshot and the earlier moment whose contacts it also keeps
+        (``prev_contact_i, prev_contact_j``; SPEC §8: a load-bearing contact has lasted
+        longer than 2 t_col): two of the longest collisions present (the heaviest grain
+        against a wall), plus one step. 0 when the run keeps no contact snapshots."""
+        out = self.scene.output
+        if not (out.contacts and out.snapshot_every):
+            return 0
+        if not hasattr(self, "_lag"):
+            c = self.scene.contact
+            m_max = float(self.world.max(self.engine.grains.ccol(K.M).max(initial=0.0)))
+            t_col = collision_time(c.kn, c.gamma, m_max) if m_max > 0 else None
+            # an overdamped contact has no collision time: 100 steps, as t_col/50 x 2
+            lag = 100 if t_col is None else math.ceil(2.0 * t_col / self.engine.dt) + 1
+            self._lag = int(min(lag, out.snapshot_every - 1)) if out.snapshot_every > 1 else 0
+        return self._lag
+
+    def _record_prev_contacts(self):
+        """At ``contact_lag`` steps before a snapshot: this rank's contact pairs, which
+        the snapshot stores beside its own."""
+        from .measure import contact_forces
+        ci, cj, _, _ = contact_forces(self.engine)
+        self._prev_contacts = (self.engine.step, ci.copy(), cj.copy())
+
     def _rows(self, saved=None, contacts=False):
         """This rank's slice of the global id order (``rows.redistribute``) of the owned
         grains, their history copies and, with ``contacts``, the contacts: of the
@@ -424,6 +449,12 @@ class Simulation:
             ci, cj, fn, ft = contact_forces(e)
             sets["contacts"] = ({"contact_i": ci, "contact_j": cj, "fn": fn, "ft": ft},
                                 ("contact_i", "contact_j"))
+            prev = getattr(self, "_prev_contacts", None)
+            lag = self.contact_lag()
+            # every rank decides alike: the record's step is the same on all
+            if saved is None and lag and prev is not None and prev[0] == e.step - lag:
+                sets["prev"] = ({"prev_contact_i": prev[1], "prev_contact_j": prev[2]},
+                                ("prev_contact_i", "prev_contact_j"))
         return redistribute(self.world, ids, sets)
 
     @staticmethod
@@ -442,6 +473,8 @@ class Simulation:
             fields.update({"history_i": h["i"], "history_j": h["j"], "history_s": h["s"]})
         if "contacts" in sl:
             fields.update(sl["contacts"])
+        if "prev" in sl and not final:
+            fields.update(sl["prev"])
         return fields
 
     def snapshot(self):
@@ -577,6 +610,12 @@ class Simulation:
         for every in (out.series_every, out.snapshot_every, out.checkpoint_every):
             if every:
                 n = min(n, every - e.step % every)
+        lag = self.contact_lag()
+        if lag:
+            # stop at the moment whose contacts the next snapshot keeps
+            k = (-e.step - lag) % out.snapshot_every
+            if k > 0:
+                n = min(n, k)
         return max(int(n), 0)
 
     def check(self):
@@ -618,6 +657,9 @@ class Simulation:
             self.check()
         if e.step % out.series_every == 0:
             row = self._write_row()
+        lag = self.contact_lag()
+        if lag and (e.step + lag) % out.snapshot_every == 0:
+            self._record_prev_contacts()
         if out.snapshot_every and e.step % out.snapshot_every == 0:
             self.snapshot()
         if out.checkpoint_every and e.step % out.checkpoint_every == 0:

@@ -162,3 +162,38 @@ def test_export_and_report_to_an_unwritable_place(tmp_path):
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and str(blocker) in lines[0] and "Traceback" not in r.stderr
     assert blocker.read_text() == ""
+
+
+def test_contact_snapshots_keep_the_contacts_of_two_collisions_earlier(tmp_path):
+    """With contacts = true each snapshot also holds the contacts of ``contact_lag`` steps
+    before it (> 2 t_col of the longest collision present, SPEC §8's lasting contacts),
+    and asking for them changes no trajectory."""
+    import math
+    from mpigran.engine import collision_time
+    from mpigran.domain import self_world
+    from mpigran.scene import parse_scene
+    from mpigran.simulation import Simulation
+    scene = parse_scene(SCENE, ".")
+    sim = Simulation(scene, tmp_path / "c", world=self_world(), progress=False)
+    lag = sim.contact_lag()
+    # the heaviest grain (mass 1) against a wall: m_eff = m
+    t_col = collision_time(1.0, 1.0, 1.0)
+    assert lag * sim.engine.dt > 2.0 * t_col and lag == math.ceil(2 * t_col / sim.engine.dt) + 1
+    sim.run()
+    sim.close()
+    plain = mpigran.run(scene.with_overrides(["output.contacts=false",
+                                              "output.snapshot_every=0"]), tmp_path / "p")
+    run = mpigran.io.open_run(tmp_path / "c")
+    for k in plain.series:
+        assert np.array_equal(plain.series[k], run.series[k], equal_nan=True), k
+    for k in plain.final:
+        assert np.array_equal(plain.final[k], run.final[k]), k
+    assert run.snapshots
+    lasting = 0
+    for step in run.snapshots:
+        snap = run.snapshot(step)
+        now = set(zip(snap["contact_i"].tolist(), snap["contact_j"].tolist()))
+        before = list(zip(snap["prev_contact_i"].tolist(), snap["prev_contact_j"].tolist()))
+        assert before == sorted(before)               # sorted like contact_i, contact_j
+        lasting += len(now & set(before))
+    assert lasting > 0      # a dense sheared packing keeps most of its contacts

@@ -47,6 +47,34 @@ def test_two_ranks_equal_one(tmp_path_factory, shear):
 
 
 @pytest.mark.mpi(min_size=2)
+def test_contact_snapshots_equal_one_ranks(tmp_path_factory):
+    """Snapshots with contacts (fn, ft and the earlier moment's contact pairs) are the
+    one-rank run's bit for bit: the force of a contact across a strip edge is computed
+    at the ghost's current velocity, not the half-step one of the last exchange."""
+    w = world()
+    assert w.size == 2, "launch with the project's own mpiexec -n 2"
+    base = w.bcast(str(tmp_path_factory.mktemp("snapinv")) if w.root else None)
+    scene = sheared_layer("shear_cvbc").with_overrides(["output.snapshot_every=400",
+                                                        "output.contacts=true"])
+    _run(scene, os.path.join(base, "par"), w)
+    problem = None
+    if w.root:
+        _run(scene, os.path.join(base, "ser"), self_world())
+        a = open_run(os.path.join(base, "ser"))
+        b = open_run(os.path.join(base, "par"))
+        bad = [] if a.snapshots == b.snapshots and a.snapshots else ["the snapshot list"]
+        for step in a.snapshots:
+            x, y = a.snapshot(step), b.snapshot(step)
+            if "prev_contact_i" not in x or sorted(x) != sorted(y):
+                bad.append(f"datasets at {step}")
+                continue
+            bad += [f"{step}.{k}" for k in x if not np.array_equal(x[k], y[k])]
+        problem = ", ".join(bad[:8]) or None
+    problem = w.bcast(problem)
+    assert problem is None, f"two ranks differ from one in snapshot {problem}"
+
+
+@pytest.mark.mpi(min_size=2)
 def test_output_never_gathers_the_system_on_one_rank(tmp_path_factory, monkeypatch):
     """SPEC §7: beyond ~10^7 grains output must not need the whole system on one rank.
     The writers redistribute the rows by id range (each rank ends with one contiguous
