@@ -179,6 +179,37 @@ def test_unusable_checkpoint_starts_the_point_afresh(tmp_path):
     assert "--restart" in h1 and l1 and "--restart" not in h2
 
 
+def test_sigterm_stops_a_pool_at_its_checkpoints(tmp_path):
+    """SIGTERM to a pool driver reaches its runs: each writes its checkpoint and stops,
+    the driver exits 143 without a report and releases the locks; the same command then
+    continues the points (the runs' checkpoints are where --point would resume)."""
+    root = tmp_path / "s"
+    args = TINY + ["--nu", "0.8", "0.84", "--out", str(root), "--workers", "2",
+                   "--set", "stages.1.ke_threshold=1e-40",
+                   "--set", "stages.1.max_steps=50000000"]
+    proc = subprocess.Popen([sys.executable, DRIVER, *args], cwd=ROOT, env=_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    outs = [_tiny_point(nu).out(str(root)) for nu in (0.8, 0.84)]
+    deadline = time.time() + 60
+    while time.time() < deadline and proc.poll() is None:
+        logs = [os.path.join(o, "log.txt") for o in outs]
+        if all(os.path.isfile(f) and "stage 1" in open(f).read() for f in logs):
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.stdout.read()
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    text, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 143, text
+    assert text.count("stopped") >= 2 and "2 stopped by SIGTERM" in text
+    assert "report:" not in text
+    for o in outs:
+        assert os.path.isfile(os.path.join(o, "checkpoint.h5"))
+        assert not os.path.exists(os.path.join(o, "driver.lock"))
+        (_, lines), = _log_runs(os.path.join(o, "driver.log"))
+        assert any("stopped by SIGTERM" in ln for ln in lines)
+
+
 # --------------------------------------------------------------------------- the lock
 
 def test_dead_holder_elsewhere_is_taken_over_and_the_point_continued(tmp_path):
@@ -420,6 +451,16 @@ def test_slurm_scripts_parse():
     assert "#SBATCH --requeue" in text and "#SBATCH --signal=B:TERM@" in text
 
 
+def test_array_script_warms_the_numba_cache(tmp_path):
+    """sweep_array.sbatch --warm (the job before the array): the venv named by
+    MPIGRAN_ENV, then mpigran.warm, exit 0."""
+    r = subprocess.run(["bash", "-x", os.path.join(SLURM, "sweep_array.sbatch"), "--warm"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300,
+                       env=_env(MPIGRAN_ENV=os.path.dirname(os.path.dirname(sys.executable))))
+    assert r.returncode == 0, r.stderr
+    assert "import mpigran.warm as w; w.warm()" in r.stderr     # the -x trace
+
+
 def _fake_sbatch(bin_, calls):
     bin_.mkdir(exist_ok=True)
     (bin_ / "sbatch").write_text(f"""#!/bin/bash
@@ -457,7 +498,7 @@ def test_submit_sweep_array_and_report_dependency(tmp_path, warm):
     jobs = _sbatch_calls(calls)
     if warm == "1":
         (wid, wargs), *jobs = jobs
-        assert any("mpigran.warm" in a and a.startswith("--wrap=") for a in wargs)
+        assert wargs[-2].endswith("sweep_array.sbatch") and wargs[-1] == "--warm"
         assert not any(a.startswith("--dependency") for a in wargs)
     (aid, aargs), (rid, rargs) = jobs
     assert "--parsable" in aargs and f"--array=0-{n - 1}%3" in aargs

@@ -19,8 +19,10 @@ point at once. Another driver takes a lock over when its holder is a process of 
 that is gone, when its heartbeat is older than ``--stale-after`` seconds (default 300), when
 it belongs to the same Slurm job or array task at another restart count (a requeued task),
 or when ``squeue`` reports its Slurm job as not running; otherwise it skips the point.
-Taking over is race-free: claimants of one stale lock go through an O_EXCL file named
-after that lock, and only the one that creates it replaces the lock.
+Taking over is race-free: whoever changes an existing lock (a claimant replacing a stale
+one, the holder's heartbeat, its release) first creates, with O_EXCL, a file named after
+that lock's token, so of two claimants only one replaces it, and a heartbeat never writes
+back a lock taken over meanwhile.
 """
 from __future__ import annotations
 

@@ -5,16 +5,17 @@
 #   MAXPAR=64 SBATCH_TIMELIMIT=01:00:00 jobs/slurm/submit_sweep.sh sweep_cfbc --out runs/cfbc --seeds 1 2
 # Run it from the repository root with mpigran's venv active (it runs the driver once,
 # with --count, to size the array). Three jobs:
-#   1. the numba cache warm-up on a compute node (python -c "import mpigran.warm as w;
-#      w.warm()"), so that the array's tasks load compiled kernels instead of each
-#      compiling them (WARM=0: none, when the cache is already warm for those nodes);
+#   1. the numba cache warm-up on a compute node (sweep_array.sbatch --warm: python -c
+#      "import mpigran.warm as w; w.warm()"), so that the array's tasks load compiled
+#      kernels instead of each compiling them (WARM=0: none, the cache is warm already);
 #   2. the array jobs/slurm/sweep_array.sbatch DRIVER ARGS, --array=0-(N-1)%MAXPAR
 #      (MAXPAR tasks at once, default 32), after the warm-up;
 #   3. DRIVER ARGS --report-only, --dependency=afterany on the array: the report of
 #      whatever finished (it prints "report: K of N points finished").
 # Resubmitting: the same command again. Finished points exit at once, interrupted ones
 # continue from their checkpoints, points still held by a running task (a fresh
-# driver.lock heartbeat) exit 75. One point by hand: sbatch --array=K jobs/slurm/sweep_array.sbatch DRIVER ARGS.
+# driver.lock heartbeat) exit 75. One point by hand:
+#   sbatch --array=K jobs/slurm/sweep_array.sbatch DRIVER ARGS
 # Site settings: sbatch's own variables (SBATCH_ACCOUNT, SBATCH_PARTITION,
 # SBATCH_TIMELIMIT, ...) apply to all three jobs; MPIGRAN_ENV and MODULES reach the jobs
 # through the environment (sweep_array.sbatch). Slurm logs go to LOGDIR (default
@@ -43,8 +44,7 @@ fi
 after=()
 if [ "${WARM:-1}" != 0 ]; then
     warm=$(sbatch --parsable --job-name="mpigran-warm" --ntasks=1 --time=00:30:00 \
-        --output="$logdir/%x-%j.out" \
-        --wrap="${MODULES:+module load $MODULES && }. \"\${MPIGRAN_ENV:-\$HOME/mpigran-env}/bin/activate\" && python -c 'import mpigran.warm as w; w.warm()'")
+        --output="$logdir/%x-%j.out" "$here/sweep_array.sbatch" --warm)
     warm=${warm%%;*}
     after=(--dependency="afterok:$warm")
     echo "numba warm-up: job $warm"

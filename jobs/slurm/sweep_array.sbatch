@@ -3,13 +3,16 @@
 #   python jobs/paper/DRIVER.py ARGS --point K
 # Submit with jobs/slurm/submit_sweep.sh DRIVER ARGS (it sets --array, the numba warm-up
 # job before and the report job after). Without an array task id (the report job) the
-# driver runs with ARGS as they are, e.g. ARGS ending in --report-only.
+# driver runs with ARGS as they are, e.g. ARGS ending in --report-only. With the single
+# argument --warm it fills the numba cache (python -c "import mpigran.warm as w; w.warm()")
+# and exits: the job submit_sweep.sh runs on a compute node before the array.
 #
 # Install mpigran once (serial points need no MPI; the mpich extra is not needed):
 #   module load python                  (or your site's modules)
 #   python -m venv ~/mpigran-env && . ~/mpigran-env/bin/activate
 #   pip install -e ".[test]"
-# MPIGRAN_ENV names another venv; MODULES="python/3.11 hdf5" are loaded first if set.
+# MPIGRAN_ENV names another venv; MODULES="python/3.11 hdf5" are loaded first if set (if
+# `module` is unknown in your site's batch jobs, make the first line #!/bin/bash -l).
 #
 # Time limit: 120 s before it Slurm sends TERM to this script (--signal=B:TERM@120),
 # which passes it to the driver, which passes it to mpigran: the run writes its checkpoint
@@ -28,18 +31,21 @@
 #SBATCH --signal=B:TERM@120
 set -uo pipefail
 if [ $# -lt 1 ]; then
-    echo "usage: sbatch sweep_array.sbatch DRIVER [ARGS...]" >&2
+    echo "usage: sbatch sweep_array.sbatch DRIVER [ARGS...] | --warm" >&2
     exit 2
 fi
-driver=${1%.py}; driver=${driver##*/}; shift
 cd "${SLURM_SUBMIT_DIR:-.}"
 if [ -n "${MODULES:-}" ]; then
     # shellcheck disable=SC2086
     module load $MODULES
 fi
-. "${MPIGRAN_ENV:-$HOME/mpigran-env}/bin/activate"
+. "${MPIGRAN_ENV:-$HOME/mpigran-env}/bin/activate" || exit 2
 # one core per point: no threads beyond it
 export OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
+if [ "$1" = --warm ]; then
+    exec python -c "import mpigran.warm as w; w.warm()"
+fi
+driver=${1%.py}; driver=${driver##*/}; shift
 
 args=()
 if [ $# -gt 0 ]; then args=("$@"); fi
