@@ -28,6 +28,11 @@ def _parser():
     r.add_argument("--progress-every", type=float, default=60.0, metavar="SECONDS",
                    help="off a terminal: a plain progress line every SECONDS on stderr "
                         "and in log.txt (default 60; 0: none)")
+    rr = sub.add_parser("rerun", help="run a results-ledger point again and compare "
+                                      "its results bit for bit")
+    rr.add_argument("point", metavar="POINT.json")
+    rr.add_argument("--out", help="output directory (default runs/rerun/<name>)")
+    rr.add_argument("--quiet", action="store_true")
     st = sub.add_parser("status", help="what a run is doing, or how it ended (works "
                                        "while it runs, from any host)")
     st.add_argument("dirs", nargs="+", metavar="DIR")
@@ -86,6 +91,44 @@ def cmd_run(args):
               file=sys.stderr)
         return 143
     return 0
+
+
+def cmd_rerun(args):
+    """Run a ledger point's scene as it stands (any rank count) and compare every
+    result with the ledger's: exit 0 when all are bitwise equal, 1 otherwise."""
+    from .ledger import read_point, compare_results, record
+    from .scene import parse_scene
+    from .simulation import Simulation
+    rec = read_point(args.point)
+    if rec is None:
+        raise UserError(f"{args.point}: not a ledger point file (docs/data/<study>/*.json)")
+    scene = parse_scene(rec["scene"], os.path.dirname(os.path.abspath(args.point)))
+    out = args.out or os.path.join("runs", "rerun", scene.name)
+    sim = Simulation(scene, out, progress=not args.quiet)
+    try:
+        finished = sim.run()
+    finally:
+        sim.close()
+    if not finished:
+        return 143
+    if not sim.world.root:
+        return 0
+    new = record(out)
+    diff = compare_results(rec["results"], new["results"])
+    same = {k: rec.get(k) == new.get(k) for k in ("commit", "cpu", "libraries", "ranks")}
+    print(f"ledger {args.point}: {rec.get('ranks')} rank(s), commit {rec.get('commit')}, "
+          f"{rec.get('cpu')}")
+    print(f"rerun  {out}: {new.get('ranks')} rank(s), commit {new.get('commit')}, "
+          f"{new.get('cpu')}" + ("" if all(same.values()) else "  (differs in: " +
+                                 ", ".join(k for k, v in same.items() if not v) + ")"))
+    if not diff:
+        n = sum(len(r) for r in rec["results"].values())
+        print(f"identical: all {n} result values of {len(rec['results'])} stages, bit for bit")
+        return 0
+    print(f"{len(diff)} result value(s) differ:")
+    for name, k, a, b in diff[:40]:
+        print(f"  {name}.{k}: ledger {a!r}, rerun {b!r}")
+    return 1
 
 
 def cmd_status(args):
@@ -215,12 +258,12 @@ def _warm_cache_once():
 
 def main(argv=None):
     args = _parser().parse_args(argv)
-    if args.command in ("run", "bench"):
+    if args.command in ("run", "rerun", "bench"):
         _warm_cache_once()
     from .io import InputError
     from .engine import SimulationError
     from .domain import DecompositionError
-    handlers = {"run": cmd_run, "status": cmd_status, "bench": cmd_bench,
+    handlers = {"run": cmd_run, "rerun": cmd_rerun, "status": cmd_status, "bench": cmd_bench,
                 "export": cmd_export, "report": cmd_report}
     try:
         return handlers[args.command](args)

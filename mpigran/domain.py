@@ -92,6 +92,16 @@ class World:
 _WORLD = None
 
 
+def mpi_versions():
+    """{"mpi4py": version, "MPI": the MPI library's own version line}, for provenance."""
+    import mpi4py
+    try:
+        lib = MPI.Get_library_version().strip().splitlines()[0]
+    except Exception:       # an MPI without the call: its standard version then
+        lib = "MPI %d.%d" % MPI.Get_version()
+    return {"mpi4py": mpi4py.__version__, "MPI": lib}
+
+
 def self_world():
     """A one-rank world of this process alone (a serial run inside an MPI job)."""
     return World(MPI.COMM_SELF)

@@ -262,7 +262,12 @@ class Engine:
 
     def prime(self):
         """Forces and torques of the current state, without moving anything and without
-        advancing the shear histories or the energy audit."""
+        advancing the shear histories or the energy audit. On several ranks the ghosts
+        are refreshed first: between steps their velocities are the half-step ones of
+        the last exchange, and the dashpot of a contact across a strip edge would then
+        differ from one rank's (the step strain's G did, by 1e-8 relative)."""
+        if self.domain is not None:
+            self.domain.forward(self)
         self.forces(advance_history=False)
         g = self.grains
         close_step(g.G, self.F, g.C, g.n_own, self.prm, self.frictional, False, False)

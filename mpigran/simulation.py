@@ -118,6 +118,11 @@ class Simulation:
         self.n_grains = int(self.world.int_sum(np.array([self.engine.grains.n_own]))[0])
         self.area = grain_area(self.engine, self.world)
         self._hb = (time.monotonic(), self.engine.step)
+        self._provenance = None
+        if self.world.root:
+            from .domain import mpi_versions
+            from .ledger import provenance
+            self._provenance = provenance(mpi_versions())
         self._write_status("running")
 
     # ---- setup ---------------------------------------------------------------------
@@ -334,7 +339,7 @@ class Simulation:
                                                                          "step_strain")),
             "rate": self._rate, "eta_s": self._eta(), "last_row": self._last_row,
             "results": self.results_so_far, "checkpoint": ckpt, "restart": restart,
-            "message": self._message,
+            "message": self._message, "provenance": self._provenance,
         }
         write_status(self.out_dir, status)
 

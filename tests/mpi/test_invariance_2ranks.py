@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(__file__)))
-from scenes import sheared_layer  # noqa: E402
+from scenes import compacted_layer, sheared_layer  # noqa: E402
 
 from mpigran.domain import world, self_world  # noqa: E402
 from mpigran.io import open_run  # noqa: E402
@@ -43,6 +43,38 @@ def test_two_ranks_equal_one(tmp_path_factory, shear):
             bad.append("ranks attribute")
         problem = ", ".join(bad) or None
     problem = w.bcast(problem)        # both ranks fail together (no hang)
+    assert problem is None, f"two ranks differ from one in {problem}"
+
+
+@pytest.mark.mpi(min_size=2)
+def test_static_protocol_two_ranks_equal_one(tmp_path_factory):
+    """Compaction, relaxation and the step strain (its affine step and the forces of
+    the sheared state computed at once) give one rank's bits, G included."""
+    w = world()
+    assert w.size == 2, "launch with the project's own mpiexec -n 2"
+    base = w.bcast(str(tmp_path_factory.mktemp("static")) if w.root else None)
+    scene = compacted_layer("static_inv", 0.88, n_side=12, seed=3, stages="""
+[[stages]]
+type = "relax"
+[[stages]]
+type = "step_strain"
+""")
+    _run(scene, os.path.join(base, "par"), w)
+    problem = None
+    if w.root:
+        _run(scene, os.path.join(base, "ser"), self_world())
+        a = open_run(os.path.join(base, "ser"))
+        b = open_run(os.path.join(base, "par"))
+        bad = [f"final.{k}" for k in a.final if not np.array_equal(a.final[k], b.final[k])]
+        bad += [f"series.{k}" for k in a.series
+                if not np.array_equal(a.series[k], b.series[k], equal_nan=True)]
+        bad += [f"results.{n}.{k}" for n in a.results for k in a.results[n]
+                if not (a.results[n][k] == b.results[n].get(k) or
+                        a.results[n][k] != a.results[n][k])]
+        if "2_step_strain" not in a.results:
+            bad.append("no step strain result")
+        problem = ", ".join(bad[:8]) or None
+    problem = w.bcast(problem)
     assert problem is None, f"two ranks differ from one in {problem}"
 
 
