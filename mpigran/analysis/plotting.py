@@ -12,8 +12,10 @@ from matplotlib.patches import Circle
 from .loading import _shear_rows, _steady
 
 
-def _new_figure(w, h):
-    fig = Figure(figsize=(w, h), dpi=110)
+def _new_figure(w, h, layout=None):
+    """A figure on its own Agg canvas. ``layout="constrained"`` lays out the axes with
+    their legends placed outside them (then no ``tight_layout``)."""
+    fig = Figure(figsize=(w, h), dpi=110, layout=layout)
     FigureCanvasAgg(fig)
     return fig
 
@@ -29,6 +31,15 @@ _SIZE_MARKER = {"12x12": "o", "24x24": "s"}
 
 def _mu_color(mu):
     return _MU_COLOR.get(round(mu, 6), "tab:green")
+
+
+_PALETTE = ("k", "tab:orange", "tab:purple", "tab:cyan", "tab:olive", "tab:brown",
+            "tab:pink")
+
+
+def _palette(keys):
+    """A colour per key (sorted), cycling."""
+    return {k: _PALETTE[i % len(_PALETTE)] for i, k in enumerate(sorted(keys))}
 
 
 def plot_scaling(curves, path, title):

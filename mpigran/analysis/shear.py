@@ -7,8 +7,9 @@ from pathlib import Path
 import numpy as np
 
 from .loading import PAPER, _shear_rows, _steady
-from .plotting import (_contact_runs, _draw_packing, _mu_color, _new_figure, _save,
-                       _wall_positions)
+from .plotting import (_contact_runs, _draw_packing, _mu_color, _new_figure, _palette,
+                       _save, _wall_positions)
+from .spectra import eta_by_point
 from .tables import cfbc_points
 
 
@@ -62,51 +63,82 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
     several_v = any(len({row["velocity"] for row in table if round(row["nu_mean"], 3) == n})
                     > 1 for n in nus)
     nrow = len(nus) + (1 if several_v else 0)
-    fig = _new_figure(15, 3.0 * nrow + 0.6)
+    fig = _new_figure(15.5, 2.7 * nrow + 0.7, layout="constrained")
     axes = np.atleast_2d(fig.subplots(nrow, 3, squeeze=False))
-    cmap = {v: c for v, c in zip(velocities, ("k", "tab:orange", "tab:purple", "tab:cyan",
-                                              "tab:olive"))}
+    cmap = _palette(velocities)
+    eta = {(g["nu"], g["velocity"]): g for g in eta_by_point(table, spectra)}
     for i, n in enumerate(nus):
         aZ, aS, aP = axes[i]
-        for row in [t for t in table if round(t["nu_mean"], 3) == n]:
-            r = by_run[row["path"]]
-            mask, _, _ = _shear_rows(r, "shear_cvbc")
-            s = r.series
-            col = cmap.get(row["velocity"], "k")
-            lab = f"v = {row['velocity']:g}, seed {row['seed']}"
-            aZ.plot(s["strain"][mask], s["Z"][mask], lw=0.6, color=col, label=lab)
-            aS.plot(s["strain"][mask], s["sigma"][mask], lw=0.6, color=col, label=lab)
-            st = s["strain"][_steady(mask)]
-            if st.size:
-                for ax in (aZ, aS):
-                    ax.axvspan(st[0], st[-1], color="0.9", zorder=0)
-            sp = spectra.get(row["path"])
-            if sp is None:
-                aP.text(0.5, 0.5, "no spectrum: sigma is constant\n(or the steady part is "
-                        "too short)" if np.ptp(s["sigma"][mask]) == 0 else
-                        "no spectrum: steady part too short", transform=aP.transAxes,
-                        ha="center", va="center", fontsize=8, color="0.3")
-            else:
-                aP.loglog(sp.f, sp.psd, lw=0.6, color=col, alpha=0.8, label=lab)
-                fb = np.geomspace(*sp.band, 20)
-                aP.loglog(fb, sp.line(fb), "--", color="tab:red" if col == "k" else col,
-                          lw=1.4,
-                          label=f"fit: eta = {sp.eta:.2f} ± {sp.eta_err:.2f}")
+        shaded = False
+        # sigma in units of a power of ten named in the label: matplotlib's offset text
+        # would sit on the panel's title
+        sig = [np.nanmax(np.abs(by_run[t["path"]].series["sigma"][
+            _shear_rows(by_run[t["path"]], "shear_cvbc")[0]]), initial=0.0)
+            for t in table if round(t["nu_mean"], 3) == n]
+        top = max(sig, default=0.0)
+        scale = 10.0 ** np.floor(np.log10(top)) if top > 0 and np.isfinite(top) else 1.0
+        for v in sorted({t["velocity"] for t in table if round(t["nu_mean"], 3) == n}):
+            col = cmap[v]
+            group = sorted((t for t in table if round(t["nu_mean"], 3) == n and
+                            t["velocity"] == v), key=lambda t: t["seed"])
+            psds = []
+            for k, row in enumerate(group):
+                r = by_run[row["path"]]
+                mask, _, _ = _shear_rows(r, "shear_cvbc")
+                s = r.series
+                # the first seed drawn plainly, the others faint behind it
+                kw = dict(lw=0.6, color=col, alpha=0.9 if k == 0 else 0.3,
+                          zorder=3 if k == 0 else 2)
+                aZ.plot(s["strain"][mask], s["Z"][mask], **kw)
+                aS.plot(s["strain"][mask], s["sigma"][mask] / scale, **kw)
+                st = s["strain"][_steady(mask)]
+                if st.size and not shaded:
+                    for ax in (aZ, aS):
+                        ax.axvspan(st[0], st[-1], color="0.92", zorder=0)
+                    shaded = True
+                sp = spectra.get(row["path"])
+                if sp is not None:
+                    aP.loglog(sp.f, sp.psd, lw=0.5, color=col, alpha=0.3)
+                    psds.append(sp)
+            g = eta.get((n, v))
+            if not psds:
+                aP.text(0.5, 0.5, "no spectrum: steady part too short or sigma constant",
+                        transform=aP.transAxes, ha="center", va="center", fontsize=8,
+                        color="0.3")
+                continue
+            # the seeds' mean log-spectrum, when they share a frequency grid
+            same = all(p.f.shape == psds[0].f.shape and np.allclose(p.f, psds[0].f)
+                       for p in psds)
+            f0 = psds[0].f
+            mean = (10 ** np.mean([np.log10(np.maximum(p.psd, 1e-300)) for p in psds],
+                                  axis=0) if same else psds[0].psd)
+            aP.loglog(f0, mean, lw=1.1, color=col, alpha=0.95)
+            e_mean = g["eta_mean"] if g else psds[0].eta
+            fb = np.geomspace(*psds[0].band, 20)
+            inband = (f0 >= fb[0]) & (f0 <= fb[-1]) & (mean > 0)
+            if inband.any():
+                fm = np.exp(np.mean(np.log(f0[inband])))
+                pm = 10 ** np.mean(np.log10(mean[inband]))
+                err = (f" ± {g['eta_sem']:.2f}" if g and np.isfinite(g["eta_sem"]) else
+                       f" ± {psds[0].eta_err:.2f}" if len(psds) == 1 else "")
+                aP.loglog(fb, pm * (fb / fm) ** e_mean, "--", color="tab:red"
+                          if col == "k" else col, lw=1.4,
+                          label=f"v = {v:g}: eta = {e_mean:.2f}{err}"
+                                f" ({len(psds)} seed{'s' if len(psds) > 1 else ''})")
         aZ.set_ylabel("Z")
-        aS.set_ylabel("sigma (shear stress on top wall)")
+        aS.set_ylabel("sigma (top wall)" + (f" / {scale:.0e}" if scale != 1.0 else ""))
         aP.set_ylabel("P_sigma(f)")
         aZ.set_title(f"nu = {n:.3f}: coordination number", fontsize=9)
         aS.set_title(f"nu = {n:.3f}: shear stress", fontsize=9)
-        aP.set_title(f"nu = {n:.3f}: spectrum of sigma in the shaded steady part",
-                     fontsize=9)
+        aP.set_title(f"nu = {n:.3f}: spectrum of sigma (steady part)", fontsize=9)
         for ax in (aZ, aS):
             ax.set_xlabel("strain")
             ax.grid(alpha=0.3)
         aP.set_xlabel("frequency f (1/t0)")
-        aP.grid(alpha=0.3, which="both")
-        for ax in (aP, aZ):
-            if ax.get_legend_handles_labels()[0]:
-                ax.legend(fontsize=7)
+        aP.grid(alpha=0.3)
+        if aP.get_legend_handles_labels()[0]:
+            aP.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                      borderaxespad=0, frameon=False)
     if several_v:
         zero = []
         for ax, key, name in ((axes[-1][0], "sigma", "<sigma>"), (axes[-1][1], "N", "<N>")):
@@ -134,7 +166,8 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
             ax.set_title(f"{name} against v (dotted: ∝ v^2 from the slowest run)", fontsize=9)
             ax.grid(alpha=0.3, which="both")
             if ax.get_legend_handles_labels()[0]:
-                ax.legend(fontsize=7)
+                ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                          borderaxespad=0, frameon=False)
         axes[-1][2].set_visible(False)
         if zero:
             notes.append("Fig. 3: zero mean stress (not on the log axes): " +
@@ -142,9 +175,11 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
     else:
         notes.append("Fig. 3: one shear velocity per solid fraction, so no mean-stress "
                      "against velocity panel.")
-    fig.suptitle("CVBC shear (h fixed, top wall at velocity v); shaded: steady part "
-                 "(second half) used for means and spectra", fontsize=10)
-    fig.tight_layout()
+    fig.suptitle("CVBC shear (h fixed, top wall at velocity v), colour: v. Series: the "
+                 "first seed plain, the others faint; shaded: the steady part (second "
+                 "half) used for means and spectra.\nSpectra: seeds faint, their mean "
+                 "log-spectrum bold, dashed: the seeds' mean slope eta over the fit band",
+                 fontsize=10)
     return _save(fig, Path(out_dir) / "fig3_cvbc.png")
 
 
@@ -152,7 +187,7 @@ def fig_cfbc(table, fits, out_dir, notes):
     if not table:
         notes.append("Fig. 4 skipped: no CFBC shear runs.")
         return None
-    fig = _new_figure(12, 6.0)
+    fig = _new_figure(12, 6.4, layout="constrained")
     axn, axz = fig.subplots(1, 2)
     groups = sorted({(t["mu"], t["velocity"]) for t in table})
     markers = ["o", "s", "^", "D", "v"]
@@ -212,10 +247,10 @@ def fig_cfbc(table, fits, out_dir, notes):
         ax.set_ylabel(lab)
         ax.set_title(t, fontsize=10)
         ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2,
+                  frameon=False)
     fig.suptitle("CFBC shear: the layer's own solid fraction (second half of the stage; "
                  "white dot: most runs still drifting in that window)", fontsize=10)
-    fig.tight_layout()
     return _save(fig, Path(out_dir) / "fig4_cfbc.png")
 
 
@@ -251,7 +286,7 @@ def fig_cfbc_chains(runs, out_dir, notes, targets=(1e-6, 1e-3)):
         notes.append("Fig. 4 force chains skipped: no CFBC run with snapshots near N = " +
                      ", ".join(f"{t:g}" for t in targets) + ".")
         return None, []
-    fig = _new_figure(6.0 * len(chosen), 6.4)
+    fig = _new_figure(max(6.0 * len(chosen), 7.0), 6.8, layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(chosen)))
     meta = []
     for ax, (info, frames, res, n_app) in zip(axes, chosen):
@@ -274,7 +309,6 @@ def fig_cfbc_chains(runs, out_dir, notes, targets=(1e-6, 1e-3)):
         meta.append({"run": info.path, "N": n_app, "nu_mean": nu_mean, "Z_mean": z_mean,
                      "step": int(step), "Z": float(s["Z"][k]), "contacts": n_loaded})
     fig.suptitle(f"Force chains in the steady CFBC layer, {chosen[0][0].size_label}, "
-                 f"mu = {mu:g}, v = {v_min:g} (line width ∝ fn / panel's max fn)",
+                 f"mu = {mu:g}, v = {v_min:g}\n(line width ∝ fn / panel's max fn)",
                  fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
     return _save(fig, Path(out_dir) / "fig4_cfbc_chains.png"), meta

@@ -61,7 +61,7 @@ def fig_static(rows, fits, out_dir, notes):
     if not rows:
         notes.append("Fig. 2 skipped: no static sweep runs (relax / step_strain results).")
         return None
-    fig = _new_figure(13, 9.5)
+    fig = _new_figure(13, 11.5, layout="constrained")
     (axZ, axN), (axG, axA) = fig.subplots(2, 2)
     groups = sorted({(r["mu"], r["size"]) for r in rows})
     for mu, size in groups:
@@ -128,11 +128,13 @@ def fig_static(rows, fits, out_dir, notes):
         ax.set_title(t, fontsize=10)
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7, loc="lower right" if ax in (axZ, axA) else "upper left")
+            # below the axes: with several sizes and both mu the entries would cover
+            # the points
+            ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2,
+                      frameon=False)
     for ax in (axZ, axA):
         ax.text(0.01, 0.98, "dotted: the paper's nu_c", transform=ax.transAxes, ha="left",
                 va="top", fontsize=7, color="0.3")
     fig.suptitle("Static packings after compaction and relaxation (CVBC); error bars: "
                  "std over seeds", fontsize=10)
-    fig.tight_layout()
     return _save(fig, Path(out_dir) / "fig2_static.png")
