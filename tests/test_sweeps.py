@@ -554,3 +554,55 @@ def test_array_task_checkpoints_on_term_and_requeues(tmp_path):
     assert "SLURM_ARRAY_TASK_ID=0" in header
     assert any("stopped by SIGTERM" in ln for ln in lines)
     assert "--point 0" in text and "stopped" in text
+
+
+def test_ledger_points_are_done_on_any_machine(tmp_path):
+    """A finished point writes its ledger file; a sweep into a new directory with the
+    same ledger runs nothing, and its report is the run directories' report; a point
+    whose file was made under another protocol, or of another scene, is run again."""
+    ledger_dir = tmp_path / "data" / "study"
+    args = [*TINY, "--nu", "0.80", "0.86", "--ledger", str(ledger_dir), "--workers", "1"]
+    first = _driver(*args, "--out", str(tmp_path / "a"))
+    assert first.returncode == 0, first.stderr
+    files = sorted(os.listdir(ledger_dir))
+    assert files == [f"{p.name}.json" for p in sorted(SWEEP.points(
+        {"nu": (0.80, 0.86), "mu": (0.0,), "n_side": (6,), "seeds": (1,)}),
+        key=lambda p: p.name)]
+    again = _driver(*args, "--out", str(tmp_path / "b"))
+    assert again.returncode == 0 and "2 of 2 points already finished" in again.stdout
+    assert not os.path.isdir(tmp_path / "b" / files[0][:-5])   # nothing was run
+    def body(root):       # the report without its list of inputs
+        return [ln for ln in _summary(root).splitlines() if " run(s) from: " not in ln]
+    assert body(tmp_path / "a") == body(tmp_path / "b")
+    # a file of another protocol is stale: that point runs again (and is rewritten)
+    path = ledger_dir / files[0]
+    rec = json.loads(path.read_text())
+    rec["protocol"] = rec["protocol"].replace("step_strain.", "step_strain.0")
+    path.write_text(json.dumps(rec))
+    third = _driver(*args, "--out", str(tmp_path / "c"), "--no-report")
+    assert third.returncode == 0 and "1 of 2 points already finished" in third.stdout
+    assert json.loads(path.read_text())["protocol"] != rec["protocol"]
+
+
+def test_points_on_two_ranks_through_the_launcher(tmp_path):
+    """--ranks 2 runs a point under the project's mpiexec; the results are one rank's,
+    bit for bit; --workers x --ranks beyond the cores is refused in one line."""
+    from mpigran.io import open_run
+    one = _driver(*TINY, "--nu", "0.86", "--out", str(tmp_path / "one"), "--no-report",
+                  "--workers", "1")
+    two = _driver(*TINY, "--nu", "0.86", "--out", str(tmp_path / "two"), "--no-report",
+                  "--workers", "1", "--ranks", "2", "--set", "grains.n_side=8")
+    assert one.returncode == 0 and two.returncode == 0, two.stdout + two.stderr
+    name = os.listdir(tmp_path / "two")[0]
+    run = open_run(tmp_path / "two" / name)
+    assert run.attrs["ranks"] == 2
+    serial = _driver(*TINY, "--nu", "0.86", "--out", str(tmp_path / "ser"), "--no-report",
+                     "--workers", "1", "--set", "grains.n_side=8")
+    assert serial.returncode == 0
+    ref = open_run(tmp_path / "ser" / name)
+    assert ref.attrs["ranks"] == 1 and run.results == ref.results
+    cores = os.cpu_count()
+    bad = _driver(*TINY, "--out", str(tmp_path / "bad"), "--workers", str(cores),
+                  "--ranks", "2")
+    lines = bad.stderr.strip().splitlines()
+    assert bad.returncode == 2 and len(lines) == 1 and "exceed" in lines[0]

@@ -59,6 +59,28 @@ SLURM_ALIVE = {"RUNNING", "COMPLETING", "CONFIGURING", "SUSPENDED", "STOPPED", "
 EXIT_STOPPED = 143           # 128 + SIGTERM, as mpigran run
 EXIT_HELD = 75               # --point: the point is being run by another driver (EX_TEMPFAIL)
 HELD = "running in another driver, skipped"
+REPO = os.path.dirname(os.path.dirname(HERE))
+LEDGERS = os.path.join(REPO, "docs", "data")
+
+
+@dataclass
+class Launch:
+    """How each point runs: ``ranks`` MPI ranks through ``launcher`` (default: the
+    mpiexec beside this Python, the project's own), and where its ledger file goes
+    (``ledger``: a directory, docs/data/<study>; None: no ledger)."""
+
+    ranks: int = 1
+    launcher: str | None = None
+    ledger: str | None = None
+
+    def prefix(self):
+        if self.ranks <= 1 and not self.launcher:
+            return []
+        launcher = self.launcher or os.path.join(os.path.dirname(sys.executable), "mpiexec")
+        return shlex.split(launcher) + ["-n", str(self.ranks)]
+
+
+LAUNCH = Launch()
 
 
 @dataclass
@@ -77,9 +99,47 @@ class Point:
     def all_overrides(self):
         return [f'name="{self.name}"'] + list(self.overrides)
 
+    def scene_text(self):
+        """The resolved scene the point runs (what its ledger file's hash is of)."""
+        from mpigran.scene import load_scene
+        return load_scene(os.path.join(HERE, self.scene), self.all_overrides()).to_toml()
+
+    def ledger_file(self, ledger_dir):
+        return os.path.join(ledger_dir, f"{self.name}.json")
+
 
 class Stopped(Exception):
     """A run stopped by SIGTERM (its checkpoint kept for the next attempt)."""
+
+
+def in_ledger(point, ledger_dir=None):
+    """True when the point's ledger file holds its scene under today's protocol."""
+    ledger_dir = ledger_dir or LAUNCH.ledger
+    if not ledger_dir:
+        return False
+    from mpigran import ledger
+    return ledger.matches(point.ledger_file(ledger_dir), point.scene_text())
+
+
+def point_done(point, root):
+    """Finished: in the ledger (any machine, any earlier session), or in its run
+    directory here (then its ledger file is written if it is missing)."""
+    if in_ledger(point):
+        return True
+    if finished(point.out(root), point.done):
+        record_point(point, root)
+        return True
+    return False
+
+
+def record_point(point, root):
+    """Write the point's ledger file from its finished run directory (if a ledger is
+    kept and the file does not already hold this scene and protocol)."""
+    if not LAUNCH.ledger or in_ledger(point):
+        return
+    from mpigran import ledger
+    study = os.path.basename(os.path.normpath(LAUNCH.ledger))
+    ledger.write_point(point.ledger_file(LAUNCH.ledger), ledger.record(point.out(root), study))
 
 
 def finished(out_dir, done):
@@ -96,7 +156,7 @@ def finished(out_dir, done):
 def _command(point, root):
     out = point.out(root)
     ckpt = os.path.join(out, "checkpoint.h5")
-    cmd = [sys.executable, "-m", "mpigran", "run"]
+    cmd = LAUNCH.prefix() + [sys.executable, "-m", "mpigran", "run"]
     if os.path.isfile(ckpt) and os.path.isfile(os.path.join(out, "run.h5")):
         return cmd + ["--restart", ckpt], "continued"
     cmd += [os.path.join(HERE, point.scene), "--out", out]
@@ -441,10 +501,11 @@ def _run_claimed(point, root, in_process):
     out = point.out(root)
     # the to-do list is made once: another driver on the same directory may have
     # finished this point since
-    if finished(out, point.done):
+    if point_done(point, root):
         return point, "finished meanwhile, skipped", 0.0
     if in_process:
         run_in_process(point, root)
+        record_point(point, root)
         return point, "in-process", time.monotonic() - t0
     cmd, how = _command(point, root)
     rc, tail = _attempt(cmd, out)
@@ -465,6 +526,7 @@ def _run_claimed(point, root, in_process):
         raise Stopped(f"mpigran run stopped by SIGTERM ({tail})")
     if rc != 0:
         raise RuntimeError(f"{point.name}: mpigran run exited {rc}: {tail}")
+    record_point(point, root)
     return point, how, time.monotonic() - t0
 
 
@@ -473,7 +535,7 @@ def run_points(points, root, workers=2, in_process=False, log=print,
     """Run every unfinished point; returns (ran, skipped, failed) name lists. Points
     stopped by SIGTERM go to ``stopped`` (a list) if given."""
     os.makedirs(root, exist_ok=True)
-    todo = [p for p in points if not finished(p.out(root), p.done)]
+    todo = [p for p in points if not point_done(p, root)]
     skipped = [p.name for p in points if p not in todo]
     if skipped:
         log(f"{len(skipped)} of {len(points)} points already finished, skipped")
@@ -512,7 +574,7 @@ def run_point(points, k, root, in_process=False, stale_after=STALE_AFTER, log=pr
         print(f"--point {k}: out of range ({rng})", file=sys.stderr)
         return 2
     p = points[k]
-    if finished(p.out(root), p.done):
+    if point_done(p, root):
         log(f"[{k}] {p.name}: already finished, skipped")
         return 0
     try:
@@ -526,13 +588,14 @@ def run_point(points, k, root, in_process=False, stale_after=STALE_AFTER, log=pr
     log(f"[{k}] {p.name}: {how}" + ("" if how == HELD else f", {dt:.0f} s"))
     if how == HELD:
         return EXIT_HELD
-    return 0 if finished(p.out(root), p.done) else 1
+    return 0 if point_done(p, root) else 1
 
 
 def make_report(points, root, report_dir=None):
     """The report of the sweep's finished points (what a sweep ends with); returns
     report()'s dict, or None if no point is finished."""
-    done = [p.out(root) for p in points if finished(p.out(root), p.done)]
+    done = [p.out(root) if finished(p.out(root), p.done) else p.ledger_file(LAUNCH.ledger)
+            for p in points if point_done(p, root)]
     print(f"report: {len(done)} of {len(points)} points finished")
     if not done:
         print("report: no finished runs")
@@ -566,13 +629,46 @@ def common_args(description, default_out):
     ap.add_argument("--stale-after", type=float, default=STALE_AFTER, metavar="SECONDS",
                     help="take over a point's lock whose heartbeat is older than this "
                          f"(default {STALE_AFTER:.0f})")
+    ap.add_argument("--study", metavar="NAME",
+                    help="keep the results ledger docs/data/NAME/<point>.json (SPEC §8): a "
+                         "finished point writes its file there, and a point whose file "
+                         "holds its scene under today's protocol is done, on any machine")
+    ap.add_argument("--ledger", metavar="DIR", help="the ledger directory itself "
+                                                  "(instead of docs/data/<study>)")
+    ap.add_argument("--ranks", type=int, default=1,
+                    help="MPI ranks per point (default 1), launched by --launcher")
+    ap.add_argument("--launcher", default=None,
+                    help="MPI launcher of a point on several ranks (default: the mpiexec "
+                         "of this Python's environment; e.g. 'srun' on a cluster)")
     ap.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE",
                     help="a scene override added to every point (repeatable), e.g. "
                          "--set grains.radius_min=0.25")
     return ap
 
 
+def configure(args):
+    """The launch and ledger settings of a driver's arguments (``LAUNCH``); a one-line
+    error (exit 2) when --workers x --ranks exceeds the cores."""
+    cores = os.cpu_count() or 1
+    if args.ranks < 1:
+        raise SystemExit("--ranks must be at least 1")
+    if args.point is None and not args.in_process and args.workers * args.ranks > cores \
+            and not (args.list or args.count or args.report_only):
+        print(f"--workers {args.workers} x --ranks {args.ranks} = "
+              f"{args.workers * args.ranks} processes exceed the {cores} cores here",
+              file=sys.stderr)
+        raise SystemExit(2)
+    if args.in_process and args.ranks > 1:
+        print("--in-process runs points on one rank: drop --ranks", file=sys.stderr)
+        raise SystemExit(2)
+    LAUNCH.ranks = args.ranks
+    LAUNCH.launcher = args.launcher
+    LAUNCH.ledger = args.ledger or (os.path.join(LEDGERS, args.study) if args.study
+                                    else None)
+
+
 def main_common(args, points):
+    configure(args)
     if args.extra:
         points = [replace(p, overrides=[*p.overrides, *args.extra]) for p in points]
     if args.count:

@@ -68,17 +68,23 @@ class RunInfo:
         return stages[index] if index is not None and 0 <= index < len(stages) else {}
 
 
+_NOT_LEDGER = ("status.json", "summary.json")
+
+
 def _run_files(dirs):
-    """run.h5 files under each given directory (itself a run dir, or a tree of them)."""
+    """run.h5 files and results-ledger points (``docs/data/<study>/*.json``, SPEC §8)
+    under each given directory (a run dir, a ledger file, or a tree of them)."""
     seen = []
     for d in dirs:
         p = Path(d)
-        if p.is_file() and p.suffix == ".h5":
+        if p.is_file() and p.suffix in (".h5", ".json"):
             cands = [p]
         elif (p / "run.h5").is_file():
             cands = [p / "run.h5"]
         elif p.is_dir():
             cands = sorted(p.rglob("run.h5"))
+            cands += sorted(j for j in p.rglob("*.json") if j.name not in _NOT_LEDGER
+                            and not (j.parent / "run.h5").is_file())
         else:
             raise InputError(d, "no such run directory")
         for c in cands:
@@ -88,23 +94,42 @@ def _run_files(dirs):
     return seen
 
 
+def _open(f):
+    """A run directory's run, or a ledger point's (None for other JSON files)."""
+    if f.suffix != ".json":
+        return open_run(f)
+    from ..ledger import LedgerRun, read_point
+    rec = read_point(f)
+    return LedgerRun(f, rec) if rec is not None else None
+
+
 def load_runs(dirs, warn=None):
-    """RunInfo of every run.h5 found in ``dirs`` (run directories or trees of them).
+    """RunInfo of every run.h5 and ledger point found in ``dirs`` (run directories,
+    ledger files, or trees of them). A ledger point of a scene also present as a run
+    directory is counted once (the run directory).
 
     Unreadable files are skipped (reported through ``warn(message)`` if given)."""
-    out = []
-    for f in _run_files(dirs):
+    from ..ledger import scene_hash
+    out, hashes = [], set()
+    for f in sorted(_run_files(dirs), key=lambda f: f.suffix == ".json"):
         try:
-            run = open_run(f)
+            run = _open(f)
+            if run is None:
+                continue
             scene = tomllib.loads(run.scene_text) if run.scene_text else {}
         except (InputError, OSError, ValueError) as e:
             if warn:
                 warn(f"skipped {f}: {e}")
             continue
+        h = scene_hash(run.scene_text) if run.scene_text else None
+        if h is not None and h in hashes:
+            continue
+        hashes.add(h)
+        path = str(f.parent) if f.suffix != ".json" else str(f.with_suffix(""))
         grains = scene.get("grains", {})
         count = grains.get("count") or (grains.get("n_side", 0) ** 2)
-        info = RunInfo(path=str(f.parent), run=run, scene=scene,
-                       name=scene.get("name", f.parent.name),
+        info = RunInfo(path=path, run=run, scene=scene,
+                       name=scene.get("name", Path(path).name),
                        mu=float(scene.get("contact", {}).get("mu", float("nan"))),
                        count=int(count), seed=int(grains.get("seed", 0)))
         types = {k.partition("_")[2] for k in run.results}
