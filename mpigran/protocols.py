@@ -136,7 +136,8 @@ class StepStrain(Relax):
       not known yet; N < G in every packing measured, G/N = 1.8-20, so the window is
       longer than T1 and the tolerance tighter than G's: conservative). W is at least
       ``WINDOW_TCOL`` collision times and at most max_steps / ``WINDOW_CAP`` steps, so that
-      a packing with G -> 0 does not wait forever; ``drift_window`` (time, > 0) sets W.
+      a packing with G -> 0 does not wait forever, and at least one output interval (two
+      readings); ``drift_window`` (time, > 0) sets W.
     - the tolerance: ``drift_tolerance`` x |sigma - sigma0| after the step and
       ``drift_tolerance`` x eps N before it, never below ``drift_floor`` k_n eps (packings
       whose stress is ~0). ``drift_tolerance = 0`` turns the drift test off (the KE test
@@ -190,10 +191,11 @@ class StepStrain(Relax):
         return max(1, self.spec.max_steps // self.WINDOW_CAP)
 
     def _keep_steps(self, sim):
+        keep = max(self._cap_steps(), sim.scene.output.series_every)
         dw = self.spec.drift_window
         if dw:
-            return max(self._cap_steps(), int(math.ceil(dw / sim.engine.dt)))
-        return self._cap_steps()
+            keep = max(keep, int(math.ceil(dw / sim.engine.dt)))
+        return keep
 
     def _modulus_scale(self, sim, prog, sigma):
         """G's running estimate after the step; the proxy N before it."""
@@ -203,15 +205,16 @@ class StepStrain(Relax):
 
     def _window_steps(self, sim, prog, g_scale):
         dt = sim.engine.dt
+        every = sim.scene.output.series_every      # at least two readings
         if self.spec.drift_window:
-            return int(math.ceil(self.spec.drift_window / dt))
+            return max(int(math.ceil(self.spec.drift_window / dt)), every)
         w = sim.engine.walls
         h = w.h
         rho = prog["mass"] / (sim.length * h)
         g = max(g_scale, self.spec.drift_floor * sim.scene.contact.kn)
         t1 = 2.0 * h * math.sqrt(rho / g)
         t = max(t1, self.WINDOW_TCOL * prog["tcol"])
-        return min(int(math.ceil(t / dt)), self._cap_steps())
+        return max(min(int(math.ceil(t / dt)), self._cap_steps()), every)
 
     def _tolerance(self, sim, prog, g_scale):
         eps = self.spec.eps

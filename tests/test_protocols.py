@@ -256,3 +256,143 @@ def test_bad_scene_one_line_error_and_nothing_written(tmp_path):
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "grains.count" in r.stderr
     assert not out.exists()
+
+
+# ---------------------------------------------------------------- step strain end rule
+# SPEC §8: each held-wall phase of the step strain ends when the KE test holds and the
+# wall shear stress has stopped drifting over a window of at least the slowest mode's
+# period; G_err bounds what the remaining drift leaves in G; converged = false when it
+# exceeds 1% of |G|. The issue that asked for it: at the KE test alone (1e-14 per grain)
+# the wall stress of a 12x12 packing at nu = 0.88 still moves by 1e-7 - 4e-7 between the
+# two readings, against G eps ~ 2e-7 at eps = 1e-6.
+
+REL = 0.01                      # the rule's 1%
+# the reference: a KE threshold eight orders of magnitude deeper and a drift tolerance
+# a hundred times tighter than the defaults (and the floor far below either)
+REFERENCE = ["stages.2.ke_threshold=1e-22", "stages.2.drift_tolerance=1e-5",
+             "stages.2.drift_floor=1e-9"]
+
+
+def step_strain_scene(mu, strain=1e-6, overrides=(), seed=3):
+    return compacted_layer("step", 0.88, seed=seed, contact=f"mu = {mu}",
+                           stages=STATIC_PROTOCOL + f"strain = {strain}\n"
+                           ).with_overrides(list(overrides))
+
+
+@pytest.fixture(scope="module")
+def step_runs(tmp_path_factory):
+    """Runs by (mu, variant), each done once for the module."""
+    cache = {}
+    variants = {"default": [], "reference": REFERENCE, "ke_only": ["stages.2.drift_tolerance=0"]}
+
+    def get(mu, variant):
+        if (mu, variant) not in cache:
+            d = tmp_path_factory.mktemp(f"step_{mu}_{variant}")
+            run(step_strain_scene(mu, overrides=variants[variant]), d)
+            cache[mu, variant] = (results(d)["2_step_strain"],
+                                  (d / "log.txt").read_text())
+        return cache[mu, variant]
+    return get
+
+
+@pytest.mark.parametrize("mu", [0.0, 0.5])
+def test_step_strain_default_G_within_1pct_of_converged_reference(step_runs, mu):
+    """At the default settings G lies within 1% of a tightly converged reference from
+    the same relaxed packing at the same strain, G_err is reported and at most 1% of |G|,
+    and it bounds the actual difference."""
+    res, log = step_runs(mu, "default")
+    ref, _ = step_runs(mu, "reference")
+    assert res["converged"] and ref["converged"], (res, ref)
+    assert res["converged_before"] and res["converged_after"]
+    assert ref["G"] > 0
+    assert abs(res["G"] - ref["G"]) <= REL * ref["G"], (res["G"], ref["G"])
+    assert 0 < res["G_err"] <= REL * abs(res["G"]), res["G_err"]
+    assert abs(res["G"] - ref["G"]) <= res["G_err"] + ref["G_err"], (res, ref)
+    assert ref["G_err"] < res["G_err"]
+    assert res["steps_before"] > 0 and res["steps_after"] > 0
+    assert res["steps_before"] + res["steps_after"] == res["steps"]
+    assert res["eps"] == 1e-6 and "sigma0" in res
+    assert "warning" not in log
+
+
+def test_drift_test_changes_the_outcome(step_runs):
+    """With the drift test off (drift_tolerance = 0: the KE test alone, the rule before
+    SPEC §8) G is off by far more than 1%: the issue's drift of 1e-7 - 4e-7 per phase
+    against G eps ~ 2e-7 at eps = 1e-6 is an error of order 100% of G, two orders of
+    magnitude above the 1% the default rule keeps. Its own G_err shows it: converged =
+    false with a warning."""
+    ke_only, log = step_runs(0.5, "ke_only")
+    ref, _ = step_runs(0.5, "reference")
+    assert abs(ke_only["G"] - ref["G"]) > REL * ref["G"], (ke_only["G"], ref["G"])
+    assert ke_only["G_err"] > REL * abs(ke_only["G"])
+    assert abs(ke_only["G"] - ref["G"]) <= ke_only["G_err"] + ref["G_err"]
+    assert not ke_only["converged"]
+    assert "warning: stage 2 (step_strain)" in log and "G_err above 1%" in log
+    default, _ = step_runs(0.5, "default")
+    assert default["steps"] > ke_only["steps"]       # what the rule costs
+
+
+def test_step_strain_cut_short_by_max_steps_is_not_converged(tmp_path, capsys):
+    """A phase that reaches max_steps ends there, unsettled: converged = false and a
+    warning naming the phase, in the log and on stderr; G and G_err are still reported."""
+    n = 700
+    run(step_strain_scene(0.5, overrides=[f"stages.2.max_steps={n}"]), tmp_path)
+    res = results(tmp_path)["2_step_strain"]
+    assert res["steps_before"] == n and res["steps_after"] == n and res["steps"] == 2 * n
+    assert not res["converged_before"] and not res["converged_after"]
+    assert not res["converged"]
+    assert math.isfinite(res["G"]) and res["G_err"] >= 0
+    log = (tmp_path / "log.txt").read_text()
+    for phase in ("before", "after"):
+        assert f"warning: stage 2 (step_strain): the {phase}-step phase stopped at " \
+               f"max_steps {n}" in log
+    assert "the before-step phase stopped" in capsys.readouterr().err
+
+
+def _stage_start(out, stage):
+    s = open_run(out).series
+    return int(s["step"][s["stage"] == stage - 1].max())
+
+
+def test_restart_inside_step_strain_phases_is_bitwise(tmp_path):
+    """A run cut inside the before phase (at a step between outputs), exactly at the
+    affine step, and inside the after phase continues to the same run, bit for bit: the
+    window's readings and the phase bookkeeping live in the checkpoint. The cuts inside
+    the phases lie less than a window before the phase's end, where the readings taken
+    before the cut decide when it ends."""
+    scene = step_strain_scene(0.5, strain=1e-5)
+    run(scene, tmp_path / "full")
+    full = results(tmp_path / "full")["2_step_strain"]
+    start = _stage_start(tmp_path / "full", 2)
+    before, after = full["steps_before"], full["steps_after"]
+    assert before > 2 * 100 and after > 2 * 100
+    every = scene.output.series_every
+    cuts = {"in_before": start + before - 2 * every - 37, "at_step": start + before,
+            "in_after": start + before + after - 3 * every}
+    for label, step in cuts.items():
+        d = tmp_path / label
+        _, finished = run(scene, d, until_step=step)
+        assert not finished
+        sim = Simulation(None, None, world=self_world(), progress=False,
+                         restart=str(d / "checkpoint.h5"))
+        assert sim.run()
+        sim.close()
+        assert_same_run(tmp_path / "full", d, label)
+        assert results(d)["2_step_strain"] == full, label
+
+
+@pytest.mark.skipif(not os.path.exists(MPIEXEC), reason="no mpiexec beside this Python")
+def test_step_strain_on_two_ranks_equals_one(tmp_path):
+    """The end rule reads globally reduced wall forces: the same phases, G and G_err on
+    two ranks as on one."""
+    from scenes import write_scene
+    scene = step_strain_scene(0.5, strain=1e-5)
+    run(scene, tmp_path / "one")
+    path = write_scene(tmp_path / "scene.toml", scene)
+    r = subprocess.run([MPIEXEC, "-n", "2", sys.executable, "-m", "mpigran", "run", str(path),
+                        "--out", str(tmp_path / "two"), "--quiet"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert open_run(tmp_path / "two").attrs["ranks"] == 2
+    assert_same_run(tmp_path / "one", tmp_path / "two")
+    assert results(tmp_path / "two")["2_step_strain"] == results(tmp_path / "one")["2_step_strain"]

@@ -143,6 +143,21 @@ def test_full_scene_round_trips():
     assert back.to_toml() == text
 
 
+def test_step_strain_drift_keys_values_and_round_trip():
+    s = parse(MINIMAL, ["stages.0.type=step_strain", "stages.0.drift_tolerance=0",
+                        "stages.0.drift_window=250", "stages.0.drift_floor=1e-8"])
+    step = s.stages[0]
+    assert (step.drift_tolerance, step.drift_window, step.drift_floor) == (0.0, 250.0, 1e-8)
+    assert all(isinstance(v, float) for v in (step.drift_tolerance, step.drift_window))
+    text = s.to_toml()
+    assert "drift_tolerance = 0.0" in text and "drift_window = 250.0" in text
+    assert parse(text) == s
+    # a resolved scene written before the keys existed reads back with their defaults
+    old = text.replace("drift_tolerance = 0.0\n", "").replace("drift_window = 250.0\n", "")
+    assert parse(old).stages[0].drift_tolerance == 1e-3
+    assert parse(old).stages[0].drift_window == 0.0
+
+
 def test_defaults_are_filled_in():
     s = parse(MINIMAL)
     assert s.grains == sc.Grains(count=576)
@@ -159,6 +174,10 @@ def test_defaults_are_filled_in():
     assert shear.damping == 0.0 and shear.steps == 1000
     assert Stage("relax") == Stage("relax", damping=0.02, ke_threshold=1e-14, max_steps=500000)
     assert Stage("step_strain").eps == 1e-5
+    step = Stage("step_strain")
+    assert (step.ke_threshold, step.drift_tolerance, step.drift_window, step.drift_floor) == (
+        1e-14, 1e-3, 0.0, 1e-6)
+    assert Stage("relax").drift_tolerance is None and Stage("shear_cvbc", steps=1).drift_floor is None
     text = s.to_toml()
     assert "radius_std = 0.25" in text and 'dt = "auto"' in text
     assert "mass = " not in text.split("[walls]")[1].split("[")[0]  # None is omitted
@@ -314,6 +333,22 @@ BAD = [
      "stages.0.strain: must be a positive number"),
     (["stages.0.type=step_strain", "stages.0.steps=3"],
      "stages.0.steps: not a key of a step_strain stage"),
+    # SPEC §8's end rule of the step strain
+    (["stages.0.type=step_strain", "stages.0.drift_tolerance=-1e-3"],
+     "stages.0.drift_tolerance: must be a non-negative number (0: no drift test)"),
+    (["stages.0.type=step_strain", "stages.0.drift_tolerance=nan"],
+     "stages.0.drift_tolerance: must be a non-negative number"),
+    (["stages.0.type=step_strain", 'stages.0.drift_tolerance="tight"'],
+     "stages.0.drift_tolerance: must be a non-negative number"),
+    (["stages.0.type=step_strain", "stages.0.drift_window=-5"],
+     "stages.0.drift_window: must be a non-negative time (0: automatic)"),
+    (["stages.0.type=step_strain", "stages.0.drift_floor=0"],
+     "stages.0.drift_floor: must be a positive number"),
+    (["stages.0.type=step_strain", "stages.0.drift_tolerence=1e-3"],
+     "stages.0.drift_tolerence: unknown key (did you mean drift_tolerance?)"),
+    (["stages.0.type=relax", "stages.0.drift_tolerance=1e-3"],
+     "stages.0.drift_tolerance: not a key of a relax stage"),
+    (["stages.1.drift_window=100"], "stages.1.drift_window: not a key of a shear_cvbc stage"),
 ]
 
 
@@ -486,7 +521,8 @@ NONNEG_INT_KEYS = [("grains", "seed"), ("output", "snapshot_every"),
 POSITIVE_KEYS = [k for k in NUMBER_KEYS if k[1] not in ("radius_std", "ks", "gamma", "mu")]
 # (stage index in FULL, key) for numeric stage keys
 STAGE_NUMBER_KEYS = [(0, "speed"), (0, "damping"), (0, "normal_stress"), (1, "ke_threshold"),
-                     (2, "strain"), (3, "velocity"), (3, "strain"), (4, "shear_rate"),
+                     (2, "strain"), (2, "drift_tolerance"), (2, "drift_window"),
+                     (2, "drift_floor"), (3, "velocity"), (3, "strain"), (4, "shear_rate"),
                      (4, "time"), (4, "normal_stress")]
 STAGE_INT_KEYS = [(0, "max_steps"), (1, "max_steps")]
 
