@@ -9,8 +9,12 @@ Then the report (<nu> and <Z> against N).
     python jobs/paper/sweep_cfbc.py --mu 0.5 --velocity 1e-4 --normal-stress 1e-6 1e-5 \
         1e-4 1e-3 --strain 3 --seeds 1 2 --out runs/cfbc_long
 
-Resumable: finished points (a /results/<i>_shear_cfbc group) are skipped, interrupted
-ones continue from their checkpoint.
+    # the critical state up close (issue 16): the (v, N) grid, into the results ledger
+    nice -n 19 python jobs/paper/sweep_cfbc.py --grid --study cfbc_grid --out runs/cfbc_grid
+
+Resumable: finished points (a /results/<i>_shear_cfbc group, or a ledger file of the same
+scene under today's protocol) are skipped, interrupted ones continue from their
+checkpoint.
 """
 import os
 import sys
@@ -46,6 +50,42 @@ def points(spec, seed=1):
             for mu, v, n, strain in spec]
 
 
+# The critical state up close (issue 16, SPEC §8): every (v, N) of a grid, mu = 0.5,
+# three seeds where the plateau and the I-fit are read (v <= 1e-3) and two elsewhere,
+# and mu = 0 on a subset; strain 2 each (the steady state is read over the second half),
+# SNAPSHOTS contact snapshots spread over the stage for the gas and chain measures.
+GRID_V = (1e-4, 3e-4, 1e-3, 3e-3, 1e-2)
+GRID_N = (1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
+GRID_MU0 = [(1e-4, n) for n in (1e-6, 1e-4, 1e-2)] + [(1e-3, n) for n in (1e-6, 1e-4, 1e-2)]
+GRID_STRAIN = 2.0
+SNAPSHOTS = 40
+DT = 0.0475          # the default dt of the paper's grains (t_col/50), to space snapshots
+
+
+def grid_points(seeds=(1, 2, 3), strain=GRID_STRAIN):
+    """(v, N) grid points, highest velocity first within a seed (cheapest first)."""
+    out = []
+    for seed in seeds:
+        spec = [(0.5, v, n) for v in GRID_V for n in GRID_N
+                if seed <= 2 or v <= 1e-3]
+        if seed <= 2:
+            spec += [(0.0, v, n) for v, n in GRID_MU0]
+        for mu, v, n in sorted(spec, key=lambda t: (-t[1], t[2], t[0])):
+            steps = strain * H / (v * DT)
+            every = max(1000, int(round(steps / SNAPSHOTS, -2)))
+            out.append(Point(
+                name=f"cfbc_mu{fmt(mu)}_v{fmt(v)}_N{fmt(n)}_e{fmt(strain)}_s{seed}",
+                scene=SCENE,
+                overrides=[f"contact.mu={mu}", f"grains.seed={seed}",
+                           f"stages.2.velocity={v}", f"stages.2.normal_stress={n}",
+                           f"stages.2.strain={strain}",
+                           f"stages.2.ramp_time={RAMP_FRACTION * strain * H / v:.6g}",
+                           f"output.snapshot_every={every}",
+                           f"output.checkpoint_every={max(every, 200000)}"],
+                done="shear_cfbc"))
+    return out
+
+
 def main(argv=None):
     ap = common_args(__doc__.splitlines()[0], "runs/sweep_cfbc")
     ap.add_argument("--strain", type=float, help="shear strain per run (override)")
@@ -53,7 +93,24 @@ def main(argv=None):
     ap.add_argument("--mu", type=float, nargs="+", help="only these friction coefficients")
     ap.add_argument("--velocity", type=float, nargs="+", help="only these wall velocities")
     ap.add_argument("--normal-stress", type=float, nargs="+", help="only these N")
+    ap.add_argument("--grid", action="store_true",
+                    help="the (v, N) grid of the critical state study (issue 16): "
+                         f"v = {', '.join(fmt(v) for v in GRID_V)}, N = 1e-7..1e-2, "
+                         f"strain {fmt(GRID_STRAIN)}, {SNAPSHOTS} contact snapshots each")
     args = ap.parse_args(argv)
+    if args.grid:
+        pts = grid_points(tuple(args.seeds) if args.seeds != [1] else (1, 2, 3),
+                          args.strain or GRID_STRAIN)
+        for k, col in (("mu", 0), ("velocity", 1), ("normal_stress", 2)):
+            keep = getattr(args, k)
+            if keep:
+                key = {"mu": "contact.mu=", "velocity": "stages.2.velocity=",
+                       "normal_stress": "stages.2.normal_stress="}[k]
+                pts = [p for p in pts if any(
+                    abs(float(next(o for o in p.overrides if o.startswith(key))
+                              .split("=")[1]) - x) <= 1e-12 * max(abs(x), 1e-300)
+                    for x in keep)]
+        return main_common(args, pts)
     spec = REDUCED if args.reduced else FULL
     if args.strain:
         spec = [(mu, v, n, args.strain) for mu, v, n, _ in spec]
