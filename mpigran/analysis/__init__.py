@@ -21,6 +21,8 @@ One module a concern:
 - ``plotting`` the Agg canvas, colours, packings with contact forces, scaling plots;
 - ``static``   Fig. 2 and its fits;
 - ``shear``    Fig. 1, 3, 4;
+- ``rheology`` inertial and stiffness numbers, the fit of nu = nu_cs - a I^b;
+- ``chains``   load-bearing contacts, chain and gas grains, gas islands, spanning;
 - ``report``   ``report()`` and the markdown summary.
 
 Everything a figure needs is computed by small functions (``load_runs``,
@@ -31,6 +33,8 @@ from .fits import (JumpFit, PowerLawFit, bootstrap, fit_jump, fit_power_law,
                    fit_proportional)
 from .loading import PAPER, SHEAR, RunInfo, load_runs
 from .plotting import plot_scaling, plot_speed_vs_error
+from .rheology import InertialFit, fit_inertial, inertial_number, stiffness_number
+from .chains import ChainSnapshot, run_means, snapshot_chains
 from .report import report
 from .shear import fig_cfbc, fig_cfbc_chains, fig_cvbc, fig_force_chains
 from .spectra import SpectrumFit, cvbc_spectra, eta_by_point, spectrum_slope
@@ -65,4 +69,11 @@ __all__ = [
     "plot_scaling",
     "plot_speed_vs_error",
     "report",
+    "inertial_number",
+    "stiffness_number",
+    "fit_inertial",
+    "InertialFit",
+    "snapshot_chains",
+    "run_means",
+    "ChainSnapshot",
 ]

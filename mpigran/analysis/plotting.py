@@ -137,16 +137,21 @@ def _wall_positions(info, row, kind_idx):
     return np.asarray(w["id"]), x, y, np.full(x.size, 0.5 * wall_d), length
 
 
-def _draw_packing(ax, snap, walls, fn_ref, title):
+def _draw_packing(ax, snap, walls, fn_ref, title, face=None):
+    """Grains, wall grains and every contact with fn > 0 as a line of width ∝ fn.
+    ``face``: optional RGBA colour per free grain (default light grey)."""
     ids, x, y, r = snap["id"], snap["x"], snap["y"], snap["radius"]
-    wid, wx, wy, wr, length = walls
+    wid, wx, wy, wr, length = walls[:5]
     # grains, plus their periodic images near the seam (clipped by the axes)
-    circles = []
+    circles, faces = [], []
     for dx in (-length, 0.0, length):
         near = (x + dx > -1.0) & (x + dx < length + 1.0)
         circles += [Circle((xi + dx, yi), ri)
                     for xi, yi, ri in zip(x[near], y[near], r[near])]
-    ax.add_collection(PatchCollection(circles, facecolor="0.88", edgecolor="0.55",
+        if face is not None:
+            faces.append(np.asarray(face)[near])
+    ax.add_collection(PatchCollection(circles, facecolor=np.concatenate(faces)
+                                      if face is not None else "0.88", edgecolor="0.55",
                                       linewidths=0.3))
     wc = []
     for dx in (-length, 0.0, length):

@@ -2,12 +2,16 @@
 markdown summary."""
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
 import numpy as np
 
+from .critical import (ETA_BAND, fig_gas_measures, fig_inertial, fig_islands, fit_summary,
+                       inertial_fits, lasting_note, shear_measures, summary_rows)
 from .loading import PAPER, load_runs
+from .rheology import I_MAX, KAPPA_MIN
 from .shear import fig_cfbc, fig_cfbc_chains, fig_cvbc, fig_force_chains
 from .spectra import cvbc_spectra, eta_by_point
 from .static import static_fits, fig_static
@@ -168,11 +172,25 @@ def report(dirs, out_dir, n_boot=100):
                    f"<Z> = {m['Z_mean']:.2f}; drawn at step {m['step']} (Z = {m['Z']:.2f}, "
                    f"{m['contacts']} loaded contacts)" for m in meta] + [""]
 
+    # ---- SPEC §8: I, kappa, the critical state, gas and chains
+    cfm = shear_measures(runs, "shear_cfbc") if cf else []
+    cvm = shear_measures(runs, "shear_cvbc") if cv else []
+    ifits = inertial_fits(cfm, n_boot=n_boot) if cfm else {}
+    if cfm or cvm:
+        md += _critical_md(runs, cfm, cvm, ifits, fits, out, figures, notes)
+    summary = {"cfbc": {"runs": summary_rows(cfm), "inertial_fit": fit_summary(ifits),
+                        "eta_band_over_shear_rate": list(ETA_BAND)},
+               "cvbc": {"runs": summary_rows(cvm)}}
+    json_path = out / "summary.json"
+    json_path.write_text(json.dumps(summary, indent=1, allow_nan=False))
+
     if notes:
         md += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
     path = out / "summary.md"
     path.write_text("\n".join(md))
     return {"figures": figures, "summary": str(path), "fits": fits, "notes": notes,
+            "summary_json": str(json_path), "cfbc_measures": cfm, "cvbc_measures": cvm,
+            "inertial_fits": ifits,
             "runs": runs}
 
 
@@ -279,4 +297,93 @@ def _static_md(rows, fits):
                   "`ke_threshold`): " + ", ".join(f"`{_label(r['path'])}` "
                                                   f"(G {r['G']:.3g})" for r in neg[:8]))
         md.append("")
+    return md
+
+
+def _critical_md(runs, cfm, cvm, ifits, static, out, figures, notes):
+    """The section on SPEC §8: per-run I, kappa, mu_eff, eta and gas/chain means, the fit
+    of nu = nu_cs - a I^b, and its figures."""
+    md = ["## The critical state up close (SPEC §8)", "",
+          "I = (v/h) d sqrt(rho_g/N) with rho_g = sum m / sum pi R^2 and d twice the mean "
+          "radius; kappa = k_n/N; N is the applied stress (CFBC) or the measured steady "
+          "<N> (CVBC). mu_eff = <sigma>/<N>. eta: slope of the Welch spectrum of sigma "
+          f"over f/gamma_dot in [{ETA_BAND[0]:g}, {ETA_BAND[1]:g}] (the same band in units "
+          "of the shear rate for every run; – where the run does not resolve it). Gas "
+          "and chains over the steady part's contact snapshots: a contact bears load when "
+          "fn > 0.1 N d and it existed 2 t_col earlier; gas grains have no load-bearing "
+          "contact, chain grains two or more (wall contacts count); islands are gas "
+          "grains joined by Laguerre neighbours (periodic in x); spanning: load-bearing "
+          "contacts join the walls.", ""]
+    header = ["run", "mu", "v", "N", "I", "kappa", "<nu> ± sem", "<Z>", "mu_eff",
+              "eta ± err", "snaps", "gas", "chain", "islands", "mean island",
+              "largest", "spanning"]
+
+    def cells(t):
+        c = t.get("chains") or {}
+        return [_label(t["path"]), _f(t["mu"], 2), f"{t['velocity']:g}", _f(t["N"]),
+                _f(t["I"]), f"{t['kappa']:.2g}" if np.isfinite(t["kappa"]) else "–",
+                _pm(t["nu_mean"], t["nu_sem"], 4), _f(t["Z_mean"], 2), _f(t["mu_eff"], 3),
+                _pm(t["eta"], t["eta_err"], 2) if t["eta"] is not None else "–",
+                str(c.get("snapshots", 0)), _f(c.get("gas_fraction"), 2),
+                _f(c.get("chain_fraction"), 2), _f(c.get("islands_mean"), 1),
+                _f(c.get("island_size_mean"), 1), _f(c.get("island_size_max"), 1),
+                _f(c.get("spanning_fraction"), 2)]
+    for name, rows in (("CFBC", cfm), ("CVBC", cvm)):
+        if rows:
+            md += [f"{name} runs:", ""]
+            key = ((lambda t: (t["mu"], t["velocity"], t["N"], t["seed"])) if name == "CFBC"
+                   else (lambda t: (t["mu"], round(t["nu_mean"], 4), t["velocity"],
+                                    t["seed"])))
+            md.append(_md_table(header, [cells(t) for t in sorted(rows, key=key)]))
+            md.append("")
+            why = {}
+            for t in rows:
+                if t["eta"] is None and t["eta_note"]:
+                    why.setdefault(t["eta_note"], []).append(t)
+            for reason, ts in why.items():
+                notes.append(f"{name}: no eta over f/gamma_dot in [{ETA_BAND[0]:g}, "
+                             f"{ETA_BAND[1]:g}] for {len(ts)} run(s): {reason}")
+    if cfm:
+        md += [f"Fit of nu = nu_cs - a I^b to the CFBC runs with kappa >= {KAPPA_MIN:g} and "
+               f"I <= {I_MAX:g} (the rigid, dense-flow branch); b = 1 as da Cruz et al. "
+               "(PRE 72, 021309, 2005) and, as a check, b free. Errors: bootstrap over "
+               "seeds (whole seeds resampled) with >= 2 seeds, otherwise the fit's "
+               "covariance.", ""]
+        tab = []
+        for mu, e in ifits.items():
+            for key, lab in (("b1", "b = 1"), ("free", "b free")):
+                f = e.get(key)
+                if f is None:
+                    tab.append([_f(mu, 2), lab, "–", "–", "–", "–", e.get(key + "_error", "")])
+                    continue
+                tab.append([_f(mu, 2), lab, _pm(f.nu_cs, f.nu_cs_err, 4),
+                            _pm(f.a, f.a_err, 3), _pm(f.b, f.b_err, 2) if not f.b_fixed
+                            else "1 (fixed)", f"{f.n} ({f.seeds} seeds)", f.errors])
+        md.append(_md_table(["mu", "form", "nu_cs", "a", "b", "runs", "errors"], tab))
+        md.append("")
+        ref = [f"the paper's nu_c(mu={mu:g}) = {v}" for mu, v in PAPER["cfbc_nu_c"].items()
+               if mu in ifits]
+        st = [f"the static fit's nu_c(mu={mu:g}, {size}) = {e['power'].nu_c:.3f}"
+              for (mu, size), e in sorted(static.items(), key=lambda kv: str(kv[0]))
+              if "power" in e and round(mu, 6) in ifits]
+        if ref or st:
+            md += ["Beside nu_cs: " + "; ".join(ref + st) + ".", ""]
+        p = fig_inertial(cfm, ifits, static, out, notes)
+        if p:
+            figures.append(p)
+            md += [f"![nu(I)]({os.path.basename(p)})", ""]
+    p = fig_gas_measures(cfm, cvm, out, notes)
+    if p:
+        figures.append(p)
+        md += [f"![gas and chains]({os.path.basename(p)})", ""]
+    p, meta = fig_islands(cfm, runs, out, notes) if cfm else (None, [])
+    if p:
+        figures.append(p)
+        md += [f"![gas islands]({os.path.basename(p)})", ""] + \
+              [f"- N = {m['N']:g} (`{_label(m['run'])}`, step {m['step']}): gas fraction "
+               f"{m['gas_fraction']:.2f}, {m['islands']} islands, "
+               f"{'spanning' if m['spanning'] else 'not spanning'}" for m in meta] + [""]
+    n = lasting_note(cfm + cvm)
+    if n:
+        notes.append(n)
     return md

@@ -1,0 +1,445 @@
+"""The critical state up close (SPEC §8): for every shear run its inertial number I,
+stiffness number κ, effective friction μ_eff = <σ>/<N>, the slope η of its stress
+spectrum over a band fixed in units of the shear rate, and the gas and chain measures of
+its contact snapshots; <ν> against I coloured by κ with the fit ν = ν_cs − a I^b; the
+gas and chain measures against N; pictures of the chains and gas islands per N.
+
+N in I, κ and the load threshold is the applied normal stress of a CFBC run and the
+measured steady <N> of a CVBC run.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+from matplotlib.colors import LogNorm, to_rgba
+
+from .chains import NO_LASTING_NOTE, run_means, snapshot_chains
+from .loading import PAPER, _shear_rows, _steady
+from .plotting import _draw_packing, _mu_color, _new_figure, _save, _snapshot_frames, \
+    _wall_positions
+from .rheology import (I_MAX, KAPPA_MIN, fit_inertial, inertial_number, steady_mass_area,
+                       stiffness_number)
+from .spectra import spectrum_slope
+from .tables import shear_table
+
+# eta is fitted over f / gamma_dot in this band (fluctuations with strain periods from
+# 0.02 to 0.2): the same band in units of the shear rate for every run, so runs of
+# different v and length compare; a run whose steady part or sampling does not resolve
+# it has no eta
+ETA_BAND = (5.0, 50.0)
+
+_MU_MARKER = {0.5: "o", 0.0: "s"}
+
+
+def _radii(info):
+    fin = info.run.final or {}
+    if "radius" in fin:
+        return np.asarray(fin["radius"], float)
+    if info.run.snapshots:
+        return np.asarray(info.run.snapshot(info.run.snapshots[-1])["radius"], float)
+    return None
+
+
+def eta_over_shear_band(info, kind, gamma_dot, band=ETA_BAND):
+    """(eta, eta_err) of the Welch spectrum of sigma over the steady part, fitted over
+    f in band × gamma_dot; (None, reason) when the run does not resolve that band."""
+    mask, _, _ = _shear_rows(info, kind)
+    if mask is None or not (gamma_dot > 0):
+        return None, "no shear rate"
+    s = info.series
+    m = _steady(mask)
+    t = s["time"][m]
+    if t.size < 32:
+        return None, "steady part under 32 samples"
+    dt = float(np.median(np.diff(t)))
+    keep = np.r_[True, np.abs(np.diff(t) - dt) < 1e-6 * dt]
+    x = s["sigma"][m][keep]
+    lo, hi = band[0] * gamma_dot, band[1] * gamma_dot
+    if hi > 0.25 / dt:
+        return None, "band above a half of the Nyquist frequency (sample more often)"
+    # segments long enough that the band starts at the third frequency or later
+    nper = int(2 ** math.ceil(math.log2(max(2.0 / (lo * dt), 32))))
+    if nper > x.size:
+        return None, "steady part too short for the band's lowest frequency"
+    try:
+        sp = spectrum_slope(x, dt, band=(lo, hi), nperseg=nper)
+    except ValueError as e:
+        return None, str(e)
+    return (sp.eta, sp.eta_err), None
+
+
+def shear_measures(runs, kind, chains=True):
+    """One row per run of a shear kind (``shear_cfbc`` or ``shear_cvbc``): the
+    ``shear_table`` row plus ``N`` (the stress of I, κ and the load threshold), ``I``,
+    ``kappa``, ``gamma_dot``, ``mu_eff``, ``eta``, ``eta_err``, ``eta_note`` and, for
+    runs with contact snapshots in the shear stage, ``chains`` (``run_means``) and
+    ``_snaps`` [(step, series row, ChainSnapshot)]."""
+    by_path = {r.path: r for r in runs}
+    rows = []
+    for t in shear_table(runs, kind):
+        info = by_path[t["path"]]
+        row = dict(t)
+        n_load = t["N_applied"] if kind == "shear_cfbc" else t["N_mean"]
+        row["N"] = n_load
+        r = _radii(info)
+        v, h = t["velocity"], t["h_mean"]
+        if not np.isfinite(h):
+            mask, _, _ = _shear_rows(info, kind)
+            h = float(np.mean(info.series["h"][_steady(mask)])) if mask is not None \
+                else float("nan")
+        row["gamma_dot"] = v / h if h > 0 else float("nan")
+        if r is not None and r.size:
+            m_sum, a_sum = steady_mass_area(info.scene, r)
+            d = 2.0 * float(r.mean())
+            row["I"] = inertial_number(v, h, n_load, m_sum, a_sum, d=d)
+        else:
+            d = None
+            row["I"] = float("nan")
+        kn = float(info.scene.get("contact", {}).get("kn", 1.0))
+        row["kappa"] = stiffness_number(kn, n_load)
+        row["mu_eff"] = (t["sigma_mean"] / t["N_mean"] if t["N_mean"] > 0
+                         else float("nan"))
+        e, why = eta_over_shear_band(info, kind, row["gamma_dot"])
+        row["eta"], row["eta_err"] = e if e else (None, None)
+        row["eta_note"] = why
+        row["chains"], row["_snaps"], row["_snap_strain"] = {}, [], np.zeros(0)
+        if chains and info.scene.get("output", {}).get("contacts") and n_load > 0:
+            row["_snaps"] = _run_snapshots(info, kind, n_load, d)
+            row["chains"] = run_means([c for _, _, c in row["_snaps"]])
+            row["_snap_strain"] = np.array([info.series["strain"][k]
+                                            for _, k, _ in row["_snaps"]])
+        rows.append(row)
+    return rows
+
+
+def _run_snapshots(info, kind, n_load, d):
+    w = info.run.walls
+    if not w:
+        return []
+    side = np.asarray(w["side"])
+    out = []
+    for step, k in _snapshot_frames(info):
+        if step is None:
+            continue
+        snap = info.run.snapshot(step)
+        if "contact_i" not in snap:
+            continue
+        wid, wx, wy, wr, length = _wall_positions(info, k, kind)
+        out.append((step, k, snapshot_chains(snap, (wid, wx, wy, wr, side, length),
+                                             n_load, d)))
+    return out
+
+
+def _num(x):
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def summary_rows(rows):
+    """The rows as ``summary.json`` lists them (NaN as null)."""
+    out = []
+    for t in rows:
+        c = t.get("chains") or {}
+        out.append({
+            "run": t["path"], "size": t["size"], "v": _num(t["velocity"]), "N": _num(t["N"]),
+            "N_measured": _num(t["N_mean"]), "mu": _num(t["mu"]), "seed": int(t["seed"]),
+            "I": _num(t["I"]), "kappa": _num(t["kappa"]), "nu_mean": _num(t["nu_mean"]),
+            "nu_sem": _num(t["nu_sem"]), "Z_mean": _num(t["Z_mean"]),
+            "mu_eff": _num(t["mu_eff"]), "eta": _num(t["eta"]),
+            "eta_err": _num(t["eta_err"]), "steady": bool(t.get("steady", False)),
+            "gas_fraction": _num(c.get("gas_fraction")),
+            "chain_fraction": _num(c.get("chain_fraction")),
+            "islands_mean": _num(c.get("islands_mean")),
+            "island_size_mean": _num(c.get("island_size_mean")),
+            "island_size_max": _num(c.get("island_size_max")),
+            "spanning_fraction": _num(c.get("spanning_fraction")),
+            "snapshots": int(c.get("snapshots", 0)),
+            "lasting": c.get("lasting") if c else None,
+        })
+    return out
+
+
+def inertial_fits(rows, kappa_min=KAPPA_MIN, I_max=I_MAX, n_boot=200):
+    """Per mu: {"b1": InertialFit or None, "free": InertialFit or None, "error": ...} of
+    the CFBC rows' <nu> against I on kappa >= kappa_min, I <= I_max."""
+    out = {}
+    for mu in sorted({round(t["mu"], 6) for t in rows}):
+        sel = [t for t in rows if round(t["mu"], 6) == mu]
+        args = (np.array([t["I"] for t in sel], float),
+                np.array([t["nu_mean"] for t in sel], float))
+        kw = dict(seeds=np.array([t["seed"] for t in sel]),
+                  kappa=np.array([t["kappa"] for t in sel], float),
+                  kappa_min=kappa_min, I_max=I_max, n_boot=n_boot)
+        e = {}
+        for key, b in (("b1", 1.0), ("free", None)):
+            try:
+                e[key] = fit_inertial(*args, b=b, **kw)
+            except (ValueError, RuntimeError) as err:
+                e[key] = None
+                e[key + "_error"] = str(err)
+        out[mu] = e
+    return out
+
+
+def fit_summary(fits, kappa_min=KAPPA_MIN, I_max=I_MAX):
+    """``cfbc.inertial_fit`` of summary.json: the b = 1 fit of mu = 0.5 (or of the mu
+    with a fit), with the b-free fit beside it, and every mu's in ``by_mu``."""
+    def one(mu, e):
+        f = e.get("b1")
+        d = f.as_dict() if f else {"nu_cs": None, "nu_cs_err": None, "a": None, "b": 1.0,
+                                   "kappa_min": kappa_min, "I_max": I_max,
+                                   "error": e.get("b1_error")}
+        d["mu"] = mu
+        d["b_free"] = e["free"].as_dict() if e.get("free") else {
+            "error": e.get("free_error")}
+        return d
+    by_mu = {f"{mu:g}": one(mu, e) for mu, e in fits.items()}
+    pick = 0.5 if 0.5 in fits and fits[0.5].get("b1") else next(
+        (mu for mu, e in fits.items() if e.get("b1")), 0.5 if 0.5 in fits else
+        next(iter(fits), None))
+    head = one(pick, fits[pick]) if pick in fits else {
+        "nu_cs": None, "nu_cs_err": None, "a": None, "b": None, "kappa_min": kappa_min,
+        "I_max": I_max, "error": "no CFBC runs"}
+    head["by_mu"] = by_mu
+    return head
+
+
+# ---------------------------------------------------------------------------- figures
+
+def fig_inertial(rows, fits, static, out_dir, notes, kappa_min=KAPPA_MIN, I_max=I_MAX):
+    """<nu>, <Z> and mu_eff against I for every CFBC run, coloured by kappa (log colour
+    bar), with the fits nu = nu_cs - a I^b on the rigid branch (kappa >= kappa_min,
+    I <= I_max) and the static nu_c and the paper's 0.805 beside nu_cs."""
+    pts = [t for t in rows if np.isfinite(t["I"]) and t["I"] > 0]
+    if not pts:
+        notes.append("<nu>(I) skipped: no CFBC run with a positive applied N.")
+        return None
+    kap = np.array([t["kappa"] for t in pts], float)
+    norm = LogNorm(vmin=float(np.nanmin(kap)), vmax=max(float(np.nanmax(kap)),
+                                                         float(np.nanmin(kap)) * 10))
+    fig = _new_figure(15, 5.2, layout="constrained")
+    axes = fig.subplots(1, 3)
+    sc = None
+    for mu in sorted({round(t["mu"], 6) for t in pts}):
+        sel = [t for t in pts if round(t["mu"], 6) == mu]
+        I = np.array([t["I"] for t in sel])
+        k = np.array([t["kappa"] for t in sel])
+        mk = _MU_MARKER.get(mu, "^")
+        for ax, key, err in ((axes[0], "nu_mean", "nu_sem"), (axes[1], "Z_mean", None),
+                             (axes[2], "mu_eff", None)):
+            y = np.array([t[key] for t in sel], float)
+            if err:
+                ax.errorbar(I, y, yerr=[t[err] for t in sel], fmt="none", ecolor="0.6",
+                            lw=0.7, zorder=1)
+            used = (k >= kappa_min) & (I <= I_max)
+            for m, lab, kw in ((used, f"mu = {mu:g}: {used.sum()} run(s) within the cuts",
+                                dict(edgecolors="k", linewidths=0.9, alpha=1.0)),
+                               (~used, f"mu = {mu:g}: {(~used).sum()} run(s) outside them",
+                                dict(edgecolors="0.5", linewidths=0.4, alpha=0.55))):
+                if m.any():
+                    sc = ax.scatter(I[m], y[m], c=k[m], norm=norm, cmap="viridis",
+                                    marker=mk, s=36, zorder=3, label=lab, **kw)
+        e = fits.get(mu, {})
+        for key, ls in (("b1", "-"), ("free", "--")):
+            f = e.get(key)
+            if f is None:
+                continue
+            inside = I[(k >= kappa_min) & (I <= I_max)]
+            ii = np.geomspace(float(inside.min()) / 1.5, float(inside.max()) * 1.5, 60)
+            err = f" ± {f.nu_cs_err:.4f}" if np.isfinite(f.nu_cs_err) else ""
+            axes[0].plot(ii, f(ii), ls, color=_mu_color(mu), lw=1.2,
+                         label=f"mu = {mu:g}: nu_cs = {f.nu_cs:.4f}{err}, "
+                               f"b = {f.b:.2f}" + (" (fixed)" if f.b_fixed else " (free)"))
+            axes[0].axhline(f.nu_cs, color=_mu_color(mu), ls=":", lw=0.6)
+    for mu, ref in PAPER["cfbc_nu_c"].items():
+        if any(round(t["mu"], 6) == mu for t in pts):
+            axes[0].axhline(ref, color="0.3", ls="-.", lw=0.8,
+                            label=f"paper nu_c(mu={mu:g}) = {ref}")
+    for mu in sorted({round(t["mu"], 6) for t in pts}):
+        key = next((kk for kk in ((mu, "all"), (mu, "48x48"), (mu, "24x24"),
+                                  (mu, "12x12")) if "power" in static.get(kk, {})), None)
+        if key is not None:
+            axes[0].axhline(static[key]["power"].nu_c, color=_mu_color(mu),
+                            ls=(0, (1, 3)), lw=0.9,
+                            label=f"static nu_c(mu={mu:g}, {key[1]}) = "
+                                  f"{static[key]['power'].nu_c:.3f}")
+    for ax, lab, title in ((axes[0], "steady <nu>", "(a) solid fraction"),
+                           (axes[1], "steady <Z>", "(b) coordination number"),
+                           (axes[2], "mu_eff = <sigma> / <N>", "(c) effective friction")):
+        ax.set_xscale("log")
+        ax.set_xlabel("inertial number I")
+        ax.set_ylabel(lab)
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+        lo, hi = ax.get_xlim()
+        if hi > I_max:               # the inertial side the fit leaves out
+            ax.axvspan(I_max, hi, color="0.93", zorder=0)
+            ax.set_xlim(lo, hi)
+    axes[0].legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=1,
+                   frameon=False)
+    axes[1].legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14),
+                   frameon=False)
+    if sc is not None:
+        fig.colorbar(sc, ax=list(axes), label="stiffness number kappa = k_n / N",
+                     shrink=0.9)
+    fig.suptitle(f"CFBC: every run against its inertial number, colour: kappa; fits of "
+                 f"nu = nu_cs - a I^b on kappa >= {kappa_min:g} and I <= {I_max:g} (solid: "
+                 "b = 1, dashed: b free; black-edged points: within the cuts; shaded: I > "
+                 f"{I_max:g})", fontsize=10)
+    return _save(fig, Path(out_dir) / "fig5_inertial.png")
+
+
+def fig_gas_measures(cf_rows, cv_rows, out_dir, notes):
+    """Run means of the gas and chain measures against N (CFBC, one line per (mu, v)),
+    and the same measures over strain for the CVBC runs (first seed of each nu):
+    spatial coexistence against temporal."""
+    cf = [t for t in cf_rows if t.get("chains")]
+    cv = [t for t in cv_rows if t.get("_snaps")]
+    if not cf and not cv:
+        notes.append("Gas and chain figure skipped: no shear run with contact snapshots.")
+        return None
+    nrow = (1 if cf else 0) + (1 if cv else 0)
+    fig = _new_figure(15, 4.3 * nrow + 0.5, layout="constrained")
+    axes = np.atleast_2d(fig.subplots(nrow, 3, squeeze=False))
+    r = 0
+    keys = (("gas_fraction", "gas fraction"), ("island_size_mean", "mean island size "
+                                                                    "(grains)"),
+            ("spanning_fraction", "spanning fraction"))
+    if cf:
+        groups = sorted({(round(t["mu"], 6), t["velocity"]) for t in cf})
+        for g, (mu, v) in enumerate(groups):
+            sel = sorted((t for t in cf if (round(t["mu"], 6), t["velocity"]) == (mu, v)),
+                         key=lambda t: t["N"])
+            for ax, (key, _) in zip(axes[r], keys):
+                N = np.array([t["N"] for t in sel])
+                y = np.array([t["chains"][key] for t in sel])
+                # one point per run; the line through the means over seeds
+                u = np.unique(N)
+                ym = np.array([y[N == n].mean() for n in u])
+                line, = ax.plot(u, ym, "-", marker=_MU_MARKER.get(mu, "^"), ms=4, lw=0.9,
+                                label=f"mu = {mu:g}, v = {v:g}")
+                ax.plot(N, y, _MU_MARKER.get(mu, "^"), color=line.get_color(), ms=3,
+                        alpha=0.35)
+        for ax, (_, lab) in zip(axes[r], keys):
+            ax.set_xscale("log")
+            ax.set_xlabel("applied normal stress N")
+            ax.set_ylabel(lab)
+            ax.set_title(f"CFBC: {lab} (run means over snapshots)", fontsize=9)
+            ax.grid(alpha=0.3)
+        axes[r][2].set_ylim(-0.05, 1.05)
+        axes[r][2].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                          frameon=False)
+        r += 1
+    if cv:
+        nus = sorted({round(t["nu_mean"], 3) for t in cv})
+        for n in nus:
+            t = min((t for t in cv if round(t["nu_mean"], 3) == n), key=lambda t: t["seed"])
+            x = t["_snap_strain"]
+            snaps = [c for _, _, c in t["_snaps"]]
+            axes[r][0].plot(x, [c.gas_fraction for c in snaps], ".-", lw=0.8)
+            axes[r][1].plot(x, [c.island_mean for c in snaps], ".-", lw=0.8)
+            axes[r][2].plot(x, [float(c.spanning) for c in snaps], ".-", lw=0.8,
+                            drawstyle="steps-mid", label=f"nu = {n:.3f} (seed {t['seed']})")
+        for ax, (_, lab) in zip(axes[r], keys):
+            ax.set_xlabel("strain")
+            ax.set_ylabel(lab.replace("fraction", "") if ax is axes[r][2] else lab)
+            ax.set_title(f"CVBC: {lab.replace('spanning fraction', 'spanning (1) or not')}"
+                         " per snapshot", fontsize=9)
+            ax.grid(alpha=0.3)
+        axes[r][2].set_ylim(-0.1, 1.1)
+        axes[r][2].set_ylabel("spanning")
+        axes[r][2].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                          frameon=False)
+    fig.suptitle("Gas and chains (SPEC §8): load-bearing contacts fn > 0.1 N d and lasting "
+                 "> 2 t_col; gas grains have none, chain grains two or more; islands: "
+                 "gas grains joined by Laguerre neighbours", fontsize=10)
+    return _save(fig, Path(out_dir) / "fig6_gas_chains.png")
+
+
+def _island_faces(c):
+    """Face colours: gas islands in cycling pastel colours, one-contact grains pale
+    yellow, chain grains grey."""
+    base = np.array([to_rgba(x) for x in (
+        "#a6cee3", "#b2df8a", "#fb9a99", "#fdbf6f", "#cab2d6", "#8dd3c7", "#bebada",
+        "#fb8072", "#80b1d3", "#fdb462", "#b3de69", "#fccde5", "#bc80bd")])
+    face = np.tile(np.array(to_rgba("0.80")), (c.cls.size, 1))
+    face[c.cls == 1] = to_rgba("#f4f1d0")
+    g = c.label >= 0
+    face[g] = base[c.label[g] % len(base)]
+    return face
+
+
+def fig_islands(cf_rows, runs, out_dir, notes, max_panels=6):
+    """A picture per applied N (CFBC, lowest v, mu = 0.5 preferred, lowest seed): the
+    snapshot whose gas fraction is nearest the run's mean, contacts drawn as in Fig. 4,
+    gas islands shaded (one colour per island), chain grains grey."""
+    cands = [t for t in cf_rows if t.get("_snaps")]
+    if not cands:
+        notes.append("Gas-island pictures skipped: no CFBC run with contact snapshots in "
+                     "its shear stage.")
+        return None, []
+    mus = {round(t["mu"], 6) for t in cands}
+    mu = 0.5 if 0.5 in mus else sorted(mus)[-1]
+    cands = [t for t in cands if round(t["mu"], 6) == mu]
+    # the velocity with the most applied stresses (the lowest on a tie)
+    nv = {}
+    for t in cands:
+        nv.setdefault(t["velocity"], set()).add(t["N"])
+    v = min(nv, key=lambda u: (-len(nv[u]), u))
+    cands = [t for t in cands if t["velocity"] == v]
+    by_n = {}
+    for t in sorted(cands, key=lambda t: t["seed"]):
+        by_n.setdefault(t["N"], t)
+    chosen = [by_n[n] for n in sorted(by_n)]
+    if len(chosen) > max_panels:     # spread over the range
+        idx = np.unique(np.round(np.linspace(0, len(chosen) - 1, max_panels)).astype(int))
+        chosen = [chosen[i] for i in idx]
+    by_path = {r.path: r for r in runs}
+    ncol = min(3, len(chosen))
+    nrow = -(-len(chosen) // ncol)
+    # panels as tall as the layer is against its length, plus room for titles and labels
+    info0 = by_path[chosen[0]["path"]]
+    w = info0.run.walls
+    aspect = 1.0
+    if w:
+        aspect = (float(np.ptp(w["y"])) + 1.0) / float(w["length"][0])
+    fig = _new_figure(max(5.0 * ncol, 7.0), nrow * (4.4 * aspect + 1.3) + 0.8,
+                      layout="constrained")
+    axes = np.atleast_1d(fig.subplots(nrow, ncol, squeeze=False).ravel())
+    meta = []
+    for ax, t in zip(axes, chosen):
+        info = by_path[t["path"]]
+        gm = t["chains"]["gas_fraction"]
+        step, k, c = min(t["_snaps"], key=lambda q: abs(q[2].gas_fraction - gm))
+        snap = info.run.snapshot(step)
+        fn = snap["fn"][snap["fn"] > 0]
+        fn_ref = float(fn.max()) if fn.size else 1.0
+        walls = _wall_positions(info, k, "shear_cfbc")
+        title = (f"N = {t['N']:g}, I = {t['I']:.2g}, kappa = {t['kappa']:.0e}\n"
+                 f"gas {c.gas_fraction:.2f}, {c.islands} islands (largest {c.island_max}), "
+                 f"{'spanning' if c.spanning else 'not spanning'}"
+                 f"{'' if c.lasting else ' (force only)'}")
+        _draw_packing(ax, snap, walls, fn_ref, title, face=_island_faces(c))
+        meta.append({"run": t["path"], "N": t["N"], "step": int(step),
+                     "gas_fraction": c.gas_fraction, "islands": c.islands,
+                     "spanning": c.spanning})
+    for ax in axes[len(chosen):]:
+        ax.set_visible(False)
+    fig.suptitle(f"Chains and gas islands, CFBC {by_path[chosen[0]['path']].size_label}, "
+                 f"mu = {mu:g}, v = {v:g}; line width ∝ fn / panel's max fn\ngas grains "
+                 "coloured by island, grains with one load-bearing contact pale, chain "
+                 "grains grey", fontsize=9)
+    return _save(fig, Path(out_dir) / "fig7_gas_islands.png"), meta
+
+
+def lasting_note(rows):
+    """A note when some snapshots were classified by the force threshold alone."""
+    bad = [t for t in rows if t.get("chains") and not t["chains"].get("lasting", True)]
+    if not bad:
+        return None
+    return f"{len(bad)} run(s) without prev_contact_i/j in their snapshots: " + \
+        NO_LASTING_NOTE
