@@ -179,6 +179,24 @@ def tables(rows):
         ratio = (f"{g[1e-4]['G'] / g[1e-6]['G']:.4f}" if g.get(1e-4) and g.get(1e-6) else "")
         zz = (f"{g[1e-6]['Z']:.3f} / {g[1e-4]['Z']:.3f}" if g.get(1e-4) and g.get(1e-6) else "")
         lines.append(f"| {pk[0]} | {fmt(pk[1])} | {pk[2]:.2f} | {pk[3]} | {cells} | {ratio} | {zz} |")
+    # 3b. per packing, the three strains side by side (the table of docs/RESULTS.md)
+    lines += ["", "| n | μ | ν | seed | G_ref at ε = " + ", ".join(fmt(e) for e in eps_all) +
+              " | (G_default − G_ref)/G_ref | max G_err/G | steps default / ref (mean) | "
+              "KE test alone: (G − G_ref)/G_ref |", "|---|---|---|---|---|---|---|---|---|"]
+    for pk in packs:
+        v = {e: by.get(pk + (e,), {}) for e in eps_all}
+        if not all("default" in v[e] and "ref" in v[e] and v[e]["ref"]["G"] for e in eps_all):
+            continue
+        refs = ", ".join(f"{v[e]['ref']['G']:.4f}" for e in eps_all)
+        difs = ", ".join(f"{(v[e]['default']['G'] - v[e]['ref']['G']) / v[e]['ref']['G']:+.1e}"
+                         for e in eps_all)
+        errs = max(v[e]["default"]["G_err"] / abs(v[e]["default"]["G"]) for e in eps_all)
+        sd = sum(v[e]["default"]["steps"] for e in eps_all) / len(eps_all)
+        sr = sum(v[e]["ref"]["steps"] for e in eps_all) / len(eps_all)
+        ko = ", ".join(f"{(v[e]['keonly']['G'] - v[e]['ref']['G']) / v[e]['ref']['G']:+.0%}"
+                       if "keonly" in v[e] else "" for e in eps_all)
+        lines.append(f"| {pk[0]} | {fmt(pk[1])} | {pk[2]:.2f} | {pk[3]} | {refs} | {difs} | "
+                     f"{errs:.1e} | {sd:.0f} / {sr:.0f} | {ko} |")
     # 4. the relaxation threshold: Z, N at the end of relax and G
     lines += ["", "| n | μ | ν | seed | Z relax 1e-14 / 1e-20 | N relax 1e-14 / 1e-20 (rel. diff) | "
               "relax steps | G (ε = 1e-5) after relax 1e-14 / 1e-20 |",
