@@ -163,6 +163,67 @@ def test_shear_sweeps_through_report(tmp_path):
     assert cfbc[1e-3]["Z_mean"] > cfbc[1e-6]["Z_mean"]
     assert cfbc[1e-3]["nu_mean"] > cfbc[1e-6]["nu_mean"]   # the fast, light layer dilates
 
+    # SPEC §8 in summary.json: a row per CFBC run with I and kappa from their definitions
+    import json
+    summ = json.loads((out / "summary.json").read_text())
+    rows = {r["N"]: r for r in summ["cfbc"]["runs"]}
+    assert set(rows) == {1e-6, 1e-3}
+    need = {"v", "N", "mu", "seed", "I", "kappa", "nu_mean", "nu_sem", "Z_mean", "mu_eff",
+            "eta", "gas_fraction", "islands_mean", "spanning_fraction"}
+    assert all(need <= set(r) for r in rows.values())
+    by_n = {r.stage(r.result("shear_cfbc")[0])["normal_stress"]: r for r in res["runs"]
+            if "shear_cfbc" in r.kinds}
+    for n_app, r in rows.items():
+        info = by_n[n_app]
+        rad = np.asarray(info.run.final["radius"])
+        t = cfbc[n_app]
+        # unit masses (the scene's default): rho_g = count / sum(pi R^2)
+        rho = rad.size / (math.pi * (rad ** 2).sum())
+        I = t["velocity"] / t["h_mean"] * 2 * rad.mean() * math.sqrt(rho / n_app)
+        assert r["I"] == pytest.approx(I, rel=1e-9)
+        assert r["kappa"] == pytest.approx(1.0 / n_app)
+        if t["N_mean"] > 0:
+            assert r["mu_eff"] == pytest.approx(t["sigma_mean"] / t["N_mean"])
+        else:                    # a layer blown apart carries no stress: no mu_eff
+            assert r["mu_eff"] is None
+    # the N = 1e-6 layer kept no snapshots: no gas measures; the other has them
+    assert rows[1e-6]["gas_fraction"] is None and rows[1e-6]["snapshots"] == 0
+    g = rows[1e-3]
+    assert g["snapshots"] > 0 and 0 <= g["gas_fraction"] <= 1
+    assert 0 <= g["spanning_fraction"] <= 1 and g["islands_mean"] >= 0
+    assert summ["cfbc"]["inertial_fit"]["kappa_min"] == 1e3
+    assert summ["cfbc"]["inertial_fit"]["I_max"] == 0.1
+    assert len(summ["cvbc"]["runs"]) == 1 and summ["cvbc"]["runs"][0]["gas_fraction"] is not None
+    for name in ("fig5_inertial.png", "fig6_gas_chains.png", "fig7_gas_islands.png"):
+        assert (out / name).stat().st_size > 10_000, name
+
+
+def test_fit_inertial_recovers_nu_cs_and_bootstraps_seeds():
+    """nu = 0.812 - 0.25 I on the rigid branch, each seed offset by -1e-3, 0 or +1e-3
+    (balanced, so the fit over all seeds is exact), plus runs outside the cuts far off the
+    line: the fit must leave those out, and the bootstrap over seeds sees the offsets."""
+    I = np.array([1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2])
+    off = {1: -1e-3, 2: 0.0, 3: 1e-3}
+    Is = np.concatenate([I for _ in off] + [np.array([1e-3, 0.3])])
+    seeds = np.concatenate([np.full(I.size, s) for s in off] + [np.array([1, 2])])
+    nu = 0.812 - 0.25 * Is + np.array([off.get(s, 0.0) for s in seeds])
+    kappa = np.full(Is.size, 1e5)
+    kappa[-2] = 100.0                      # soft: outside kappa >= 1e3
+    nu[-2:] = 0.70                         # and the inertial one: outside I <= 0.1
+    f = analysis.fit_inertial(Is, nu, seeds=seeds, kappa=kappa)
+    assert f.n == 3 * I.size and f.seeds == 3
+    assert f.nu_cs == pytest.approx(0.812, abs=1e-9) and f.a == pytest.approx(0.25, rel=1e-6)
+    assert f.errors.startswith("bootstrap over 3 seeds")
+    # resampling three seeds of offsets ±1e-3: the spread of their mean, ~5e-4
+    assert 1e-4 < f.nu_cs_err < 1.5e-3
+    one = analysis.fit_inertial(Is[seeds == 2], nu[seeds == 2])
+    assert one.errors == "fit covariance" and one.nu_cs == pytest.approx(0.812, abs=1e-9)
+    free = analysis.fit_inertial(I, 0.812 - 0.5 * I ** 0.6, b=None)
+    assert free.b == pytest.approx(0.6, abs=1e-3) and free.nu_cs == pytest.approx(0.812,
+                                                                                   abs=1e-5)
+    with pytest.raises(ValueError):
+        analysis.fit_inertial(Is, nu, kappa=np.full(Is.size, 10.0))
+
 
 def test_eta_by_point_groups_seeds():
     """Slopes of the seeds of one (nu, v) are averaged with the standard error of the

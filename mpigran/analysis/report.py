@@ -380,7 +380,8 @@ def _critical_md(runs, cfm, cvm, ifits, static, out, figures, notes):
     if p:
         figures.append(p)
         md += [f"![gas islands]({os.path.basename(p)})", ""] + \
-              [f"- N = {m['N']:g} (`{_label(m['run'])}`, step {m['step']}): gas fraction "
+              [f"- islands at N = {m['N']:g} (`{_label(m['run'])}`, step {m['step']}): gas "
+               "fraction "
                f"{m['gas_fraction']:.2f}, {m['islands']} islands, "
                f"{'spanning' if m['spanning'] else 'not spanning'}" for m in meta] + [""]
     n = lasting_note(cfm + cvm)
