@@ -280,3 +280,39 @@ def test_sweep_point_lock(tmp_path):
     ran, _, failed = sweep.run_points(pts, str(root), in_process=True, log=lambda m: None)
     assert not failed and ran == [pts[0].name] and finished(out, pts[0].done)
     assert not os.path.exists(lock)
+
+
+def _fake_shear_run(sigma, dt, velocity, h):
+    """A run object as ``critical`` reads it: one CFBC shear stage (index 2) whose series
+    is ``sigma`` sampled every ``dt``, with the stage's velocity and a constant h."""
+    from types import SimpleNamespace as NS
+    n = sigma.size
+    series = {"time": dt * np.arange(n), "stage": np.full(n, 2), "sigma": sigma,
+              "h": np.full(n, h), "strain": velocity * dt * np.arange(n) / h}
+    res = {"velocity": velocity}
+    return NS(series=series, result=lambda kind, last=True: (2, res))
+
+
+def test_eta_over_a_band_fixed_in_shear_rate():
+    """The band is f/gamma_dot in [5, 50]: a random walk gives eta ≈ -2 and white noise
+    ≈ 0 there; a run whose steady half is shorter than one period of the band's lowest
+    frequency has no eta, and says why."""
+    from mpigran.analysis.critical import ETA_BAND, eta_over_shear_band
+    rng = np.random.default_rng(3)
+    dt, h = 1.0, 24.0
+    # gamma_dot such that the band is [5e-4, 5e-3] in 1/t0: well inside the Nyquist range
+    gd = 1e-4
+    x = rng.normal(size=2 ** 17)
+    walk, _ = eta_over_shear_band(_fake_shear_run(np.cumsum(x), dt, gd * h, h), "shear_cfbc",
+                                  gd)
+    white, _ = eta_over_shear_band(_fake_shear_run(x, dt, gd * h, h), "shear_cfbc", gd)
+    assert abs(walk[0] + 2.0) < 0.3 and abs(white[0]) < 0.3
+    # the steady half holds 2^10 samples, fewer than 1 / (5 gamma_dot dt) = 2000
+    short, why = eta_over_shear_band(_fake_shear_run(x[:2 ** 11], dt, gd * h, h),
+                                     "shear_cfbc", gd)
+    assert short is None and "too short" in why
+    # sampled too coarsely for the band's top (50 gamma_dot above a quarter of Nyquist)
+    coarse, why = eta_over_shear_band(_fake_shear_run(x, 10.0, 1e-3 * h, h), "shear_cfbc",
+                                      1e-3)
+    assert coarse is None and "Nyquist" in why
+    assert ETA_BAND == (5.0, 50.0)

@@ -13,6 +13,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+from matplotlib.cm import ScalarMappable
 from matplotlib.colors import LogNorm, to_rgba
 
 from .chains import NO_LASTING_NOTE, run_means, snapshot_chains
@@ -59,8 +60,8 @@ def eta_over_shear_band(info, kind, gamma_dot, band=ETA_BAND):
     lo, hi = band[0] * gamma_dot, band[1] * gamma_dot
     if hi > 0.25 / dt:
         return None, "band above a half of the Nyquist frequency (sample more often)"
-    # segments long enough that the band starts at the third frequency or later
-    nper = int(2 ** math.ceil(math.log2(max(2.0 / (lo * dt), 32))))
+    # segments long enough that their lowest frequency is at or below the band's start
+    nper = int(2 ** math.ceil(math.log2(max(1.0 / (lo * dt), 32))))
     if nper > x.size:
         return None, "steady part too short for the band's lowest frequency"
     try:
@@ -221,20 +222,23 @@ def fig_inertial(rows, fits, static, out_dir, notes, kappa_min=KAPPA_MIN, I_max=
     kap = np.array([t["kappa"] for t in pts], float)
     norm = LogNorm(vmin=float(np.nanmin(kap)), vmax=max(float(np.nanmax(kap)),
                                                          float(np.nanmin(kap)) * 10))
-    fig = _new_figure(15, 5.2, layout="constrained")
-    axes = fig.subplots(1, 3)
+    fig = _new_figure(19, 5.4, layout="constrained")
+    axes = fig.subplots(1, 4, sharex=True)
     sc = None
     for mu in sorted({round(t["mu"], 6) for t in pts}):
         sel = [t for t in pts if round(t["mu"], 6) == mu]
         I = np.array([t["I"] for t in sel])
         k = np.array([t["kappa"] for t in sel])
         mk = _MU_MARKER.get(mu, "^")
+        drift = np.array([not t.get("steady", False) for t in sel])
         for ax, key, err in ((axes[0], "nu_mean", "nu_sem"), (axes[1], "Z_mean", None),
-                             (axes[2], "mu_eff", None)):
-            y = np.array([t[key] for t in sel], float)
+                             (axes[2], "mu_eff", None), (axes[3], "eta", "eta_err")):
+            y = np.array([np.nan if t[key] is None else t[key] for t in sel], float)
             if err:
-                ax.errorbar(I, y, yerr=[t[err] for t in sel], fmt="none", ecolor="0.6",
-                            lw=0.7, zorder=1)
+                ax.errorbar(I, y, yerr=[np.nan if t[err] is None else t[err] for t in sel],
+                            fmt="none", ecolor="0.6", lw=0.7, zorder=1)
+            if (drift & np.isfinite(y)).any():    # still drifting: a white dot
+                ax.plot(I[drift], y[drift], mk, color="w", ms=2.5, zorder=5)
             used = (k >= kappa_min) & (I <= I_max)
             for m, lab, kw in ((used, f"mu = {mu:g}: {used.sum()} run(s) within the cuts",
                                 dict(edgecolors="k", linewidths=0.9, alpha=1.0)),
@@ -269,7 +273,9 @@ def fig_inertial(rows, fits, static, out_dir, notes, kappa_min=KAPPA_MIN, I_max=
                                   f"{static[key]['power'].nu_c:.3f}")
     for ax, lab, title in ((axes[0], "steady <nu>", "(a) solid fraction"),
                            (axes[1], "steady <Z>", "(b) coordination number"),
-                           (axes[2], "mu_eff = <sigma> / <N>", "(c) effective friction")):
+                           (axes[2], "mu_eff = <sigma> / <N>", "(c) effective friction"),
+                           (axes[3], "eta", f"(d) spectral slope of sigma, f/gamma_dot in "
+                                            f"[{ETA_BAND[0]:g}, {ETA_BAND[1]:g}]")):
         ax.set_xscale("log")
         ax.set_xlabel("inertial number I")
         ax.set_ylabel(lab)
@@ -279,17 +285,24 @@ def fig_inertial(rows, fits, static, out_dir, notes, kappa_min=KAPPA_MIN, I_max=
         if hi > I_max:               # the inertial side the fit leaves out
             ax.axvspan(I_max, hi, color="0.93", zorder=0)
             ax.set_xlim(lo, hi)
+    if not any(t["eta"] is not None for t in pts):
+        axes[3].text(0.5, 0.5, "no run resolves the band\n(steady part too short)",
+                     transform=axes[3].transAxes, ha="center", va="center", fontsize=8,
+                     color="0.3")
+    else:
+        for ref in (0.0, -2.0):          # the paper's white and f^-2 spectra
+            axes[3].axhline(ref, color="0.5", ls=":", lw=0.8)
     axes[0].legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=1,
                    frameon=False)
     axes[1].legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14),
                    frameon=False)
     if sc is not None:
-        fig.colorbar(sc, ax=list(axes), label="stiffness number kappa = k_n / N",
-                     shrink=0.9)
+        fig.colorbar(ScalarMappable(norm=norm, cmap="viridis"), ax=list(axes),
+                     label="stiffness number kappa = k_n / N", shrink=0.9)
     fig.suptitle(f"CFBC: every run against its inertial number, colour: kappa; fits of "
                  f"nu = nu_cs - a I^b on kappa >= {kappa_min:g} and I <= {I_max:g} (solid: "
                  "b = 1, dashed: b free; black-edged points: within the cuts; shaded: I > "
-                 f"{I_max:g})", fontsize=10)
+                 f"{I_max:g}; white dot: nu still drifting)", fontsize=10)
     return _save(fig, Path(out_dir) / "fig5_inertial.png")
 
 

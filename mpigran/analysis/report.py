@@ -182,7 +182,7 @@ def report(dirs, out_dir, n_boot=100):
                         "eta_band_over_shear_rate": list(ETA_BAND)},
                "cvbc": {"runs": summary_rows(cvm)}}
     json_path = out / "summary.json"
-    json_path.write_text(json.dumps(summary, indent=1, allow_nan=False))
+    json_path.write_text(json.dumps(_json_clean(summary), indent=1, allow_nan=False))
 
     if notes:
         md += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
@@ -388,3 +388,18 @@ def _critical_md(runs, cfm, cvm, ifits, static, out, figures, notes):
     if n:
         notes.append(n)
     return md
+
+
+def _json_clean(x):
+    """NaN and infinities as null, numpy scalars as Python numbers (strict JSON)."""
+    if isinstance(x, dict):
+        return {str(k): _json_clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_clean(v) for v in x]
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    return x
