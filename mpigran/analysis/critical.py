@@ -350,19 +350,22 @@ def fig_gas_measures(cf_rows, cv_rows, out_dir, notes):
     if cv:
         nus = sorted({round(t["nu_mean"], 3) for t in cv})
         for n in nus:
-            t = min((t for t in cv if round(t["nu_mean"], 3) == n), key=lambda t: t["seed"])
+            t = min((t for t in cv if round(t["nu_mean"], 3) == n),
+                    key=lambda t: (t["velocity"], t["seed"]))
             x = t["_snap_strain"]
             snaps = [c for _, _, c in t["_snaps"]]
             axes[r][0].plot(x, [c.gas_fraction for c in snaps], ".-", lw=0.8)
             axes[r][1].plot(x, [c.island_mean for c in snaps], ".-", lw=0.8)
             axes[r][2].plot(x, [float(c.spanning) for c in snaps], ".-", lw=0.8,
-                            drawstyle="steps-mid", label=f"nu = {n:.3f} (seed {t['seed']})")
+                            drawstyle="steps-mid",
+                            label=f"nu = {n:.3f} (v = {t['velocity']:g}, seed {t['seed']})")
         for ax, (_, lab) in zip(axes[r], keys):
             ax.set_xlabel("strain")
             ax.set_ylabel(lab.replace("fraction", "") if ax is axes[r][2] else lab)
             ax.set_title(f"CVBC: {lab.replace('spanning fraction', 'spanning (1) or not')}"
                          " per snapshot", fontsize=9)
             ax.grid(alpha=0.3)
+        axes[r][1].set_yscale("log")
         axes[r][2].set_ylim(-0.1, 1.1)
         axes[r][2].set_ylabel("spanning")
         axes[r][2].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0),

@@ -143,32 +143,47 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
         zero = []
         for ax, key, name in ((axes[-1][0], "sigma", "<sigma>"), (axes[-1][1], "N", "<N>")):
             for n in nus:
-                pts = sorted((t["velocity"], t[f"{key}_mean"], t[f"{key}_sem"])
-                             for t in table if round(t["nu_mean"], 3) == n)
-                if len(pts) < 2:
+                sel = [t for t in table if round(t["nu_mean"], 3) == n]
+                vs = np.array(sorted({t["velocity"] for t in sel}))
+                if vs.size < 2:
                     continue
-                v, m, e = map(np.array, zip(*pts))
+                # the mean over seeds at each v (error: the seeds' standard error, or
+                # the run's own with one seed); the seeds themselves faint
+                m = np.array([np.mean([t[f"{key}_mean"] for t in sel if t["velocity"] == v])
+                              for v in vs])
+                e = np.array([np.std([t[f"{key}_mean"] for t in sel if t["velocity"] == v],
+                                     ddof=1) / np.sqrt(sum(t["velocity"] == v for t in sel))
+                              if sum(t["velocity"] == v for t in sel) > 1 else
+                              next(t[f"{key}_sem"] for t in sel if t["velocity"] == v)
+                              for v in vs])
                 pos = m > 0
                 if not pos.all():
                     zero.append(f"{name} at nu = {n:.3f}, v = "
-                                + ", ".join(f"{x:g}" for x in v[~pos]))
+                                + ", ".join(f"{x:g}" for x in vs[~pos]))
                 if pos.sum() >= 1:
-                    line = ax.errorbar(v[pos], m[pos], yerr=e[pos], fmt="o-", ms=4,
+                    line = ax.errorbar(vs[pos], m[pos], yerr=e[pos], fmt="o-", ms=4,
                                        capsize=2, label=f"nu = {n:.3f}")
+                    col = line[0].get_color()
+                    each = [(t["velocity"], t[f"{key}_mean"]) for t in sel
+                            if t[f"{key}_mean"] > 0]
+                    if each:
+                        ax.plot(*zip(*each), "o", color=col, ms=3, alpha=0.3)
                     if pos.sum() >= 2:   # a v^2 guide through the slowest point
-                        vv = np.geomspace(v[pos][0], v[pos][-1], 10)
-                        ax.plot(vv, m[pos][0] * (vv / vv[0]) ** 2, ":",
-                                color=line[0].get_color(), lw=0.9)
+                        vv = np.geomspace(vs[pos][0], vs[pos][-1], 10)
+                        ax.plot(vv, m[pos][0] * (vv / vv[0]) ** 2, ":", color=col, lw=0.9)
             ax.set_xscale("log")
             ax.set_yscale("log")
             ax.set_xlabel("shear velocity v")
             ax.set_ylabel(name)
-            ax.set_title(f"{name} against v (dotted: ∝ v^2 from the slowest run)", fontsize=9)
-            ax.grid(alpha=0.3, which="both")
-            if ax.get_legend_handles_labels()[0]:
-                ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0),
-                          borderaxespad=0, frameon=False)
-        axes[-1][2].set_visible(False)
+            ax.set_title(f"{name} against v (dotted: ∝ v^2 from the slowest v)", fontsize=9)
+            ax.grid(alpha=0.3)
+        # one legend for both panels, in the free third column
+        leg = axes[-1][2]
+        leg.axis("off")
+        h, lab = axes[-1][0].get_legend_handles_labels()
+        if h:
+            leg.legend(h, lab, fontsize=8, loc="center left", frameon=False,
+                       title="mean over seeds (faint: each seed)", title_fontsize=8)
         if zero:
             notes.append("Fig. 3: zero mean stress (not on the log axes): " +
                          "; ".join(zero))
