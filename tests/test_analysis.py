@@ -316,3 +316,16 @@ def test_eta_over_a_band_fixed_in_shear_rate():
                                       1e-3)
     assert coarse is None and "Nyquist" in why
     assert ETA_BAND == (5.0, 50.0)
+
+
+def test_fit_inertial_counts_distinct_inertial_numbers():
+    """Seeds of one (v, N) differ in I by ~1% (their h and radii): two such runs are one
+    point, not a line, and b free needs four distinct I."""
+    with pytest.raises(ValueError, match="distinct I"):
+        analysis.fit_inertial(np.array([1e-3, 1.01e-3]), np.array([0.81, 0.70]),
+                              seeds=np.array([1, 2]))
+    I = np.repeat([1e-4, 1e-3, 1e-2], 2) * np.tile([1.0, 1.01], 3)
+    nu = 0.81 - 0.3 * I
+    assert analysis.fit_inertial(I, nu).nu_cs == pytest.approx(0.81, abs=1e-9)
+    with pytest.raises(ValueError, match="distinct I"):
+        analysis.fit_inertial(I, nu, b=None)

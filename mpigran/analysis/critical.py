@@ -212,9 +212,11 @@ def fit_summary(fits, kappa_min=KAPPA_MIN, I_max=I_MAX):
 # ---------------------------------------------------------------------------- figures
 
 def fig_inertial(rows, fits, static, out_dir, notes, kappa_min=KAPPA_MIN, I_max=I_MAX):
-    """<nu>, <Z> and mu_eff against I for every CFBC run, coloured by kappa (log colour
-    bar), with the fits nu = nu_cs - a I^b on the rigid branch (kappa >= kappa_min,
-    I <= I_max) and the static nu_c and the paper's 0.805 beside nu_cs."""
+    """Every CFBC run against its inertial number, coloured by kappa (log colour bar):
+    (a) <nu> with the fits nu = nu_cs - a I^b on the rigid, dense branch (kappa >=
+    kappa_min, I <= I_max) and the static nu_c and the paper's value beside nu_cs,
+    (b) <Z>, (c) mu_eff, (d) eta; (e) eta against N, one line per (mu, v); (f) the
+    soft-grain correction: <nu> minus the b = 1 fit at the run's I, against kappa."""
     pts = [t for t in rows if np.isfinite(t["I"]) and t["I"] > 0]
     if not pts:
         notes.append("<nu>(I) skipped: no CFBC run with a positive applied N.")
@@ -222,87 +224,129 @@ def fig_inertial(rows, fits, static, out_dir, notes, kappa_min=KAPPA_MIN, I_max=
     kap = np.array([t["kappa"] for t in pts], float)
     norm = LogNorm(vmin=float(np.nanmin(kap)), vmax=max(float(np.nanmax(kap)),
                                                          float(np.nanmin(kap)) * 10))
-    fig = _new_figure(19, 5.4, layout="constrained")
-    axes = fig.subplots(1, 4, sharex=True)
-    sc = None
-    for mu in sorted({round(t["mu"], 6) for t in pts}):
+    fig = _new_figure(16, 10.5, layout="constrained")
+    grid = fig.subplots(2, 3)
+    axI = [grid[0][0], grid[0][1], grid[0][2], grid[1][0]]
+    axN, axK = grid[1][1], grid[1][2]
+    for ax in axI[1:]:
+        ax.sharex(axI[0])
+    mus = sorted({round(t["mu"], 6) for t in pts})
+    for mu in mus:
         sel = [t for t in pts if round(t["mu"], 6) == mu]
         I = np.array([t["I"] for t in sel])
         k = np.array([t["kappa"] for t in sel])
         mk = _MU_MARKER.get(mu, "^")
+        used = (k >= kappa_min) & (I <= I_max)
         drift = np.array([not t.get("steady", False) for t in sel])
-        for ax, key, err in ((axes[0], "nu_mean", "nu_sem"), (axes[1], "Z_mean", None),
-                             (axes[2], "mu_eff", None), (axes[3], "eta", "eta_err")):
+        for ax, key, err in ((axI[0], "nu_mean", "nu_sem"), (axI[1], "Z_mean", None),
+                             (axI[2], "mu_eff", None), (axI[3], "eta", "eta_err")):
             y = np.array([np.nan if t[key] is None else t[key] for t in sel], float)
             if err:
                 ax.errorbar(I, y, yerr=[np.nan if t[err] is None else t[err] for t in sel],
                             fmt="none", ecolor="0.6", lw=0.7, zorder=1)
-            if (drift & np.isfinite(y)).any():    # still drifting: a white dot
-                ax.plot(I[drift], y[drift], mk, color="w", ms=2.5, zorder=5)
-            used = (k >= kappa_min) & (I <= I_max)
             for m, lab, kw in ((used, f"mu = {mu:g}: {used.sum()} run(s) within the cuts",
                                 dict(edgecolors="k", linewidths=0.9, alpha=1.0)),
                                (~used, f"mu = {mu:g}: {(~used).sum()} run(s) outside them",
                                 dict(edgecolors="0.5", linewidths=0.4, alpha=0.55))):
-                if m.any():
-                    sc = ax.scatter(I[m], y[m], c=k[m], norm=norm, cmap="viridis",
-                                    marker=mk, s=36, zorder=3, label=lab, **kw)
+                if (m & np.isfinite(y)).any():
+                    ax.scatter(I[m], y[m], c=k[m], norm=norm, cmap="viridis", marker=mk,
+                               s=36, zorder=3, label=lab, **kw)
+            if (drift & np.isfinite(y)).any():    # still drifting: a white dot
+                ax.plot(I[drift], y[drift], mk, color="w", ms=2.5, zorder=5)
         e = fits.get(mu, {})
         for key, ls in (("b1", "-"), ("free", "--")):
             f = e.get(key)
             if f is None:
                 continue
-            inside = I[(k >= kappa_min) & (I <= I_max)]
+            inside = I[used]
             ii = np.geomspace(float(inside.min()) / 1.5, float(inside.max()) * 1.5, 60)
             err = f" ± {f.nu_cs_err:.4f}" if np.isfinite(f.nu_cs_err) else ""
-            axes[0].plot(ii, f(ii), ls, color=_mu_color(mu), lw=1.2,
-                         label=f"mu = {mu:g}: nu_cs = {f.nu_cs:.4f}{err}, "
-                               f"b = {f.b:.2f}" + (" (fixed)" if f.b_fixed else " (free)"))
-            axes[0].axhline(f.nu_cs, color=_mu_color(mu), ls=":", lw=0.6)
+            axI[0].plot(ii, f(ii), ls, color=_mu_color(mu), lw=1.2,
+                        label=f"mu = {mu:g}: nu_cs = {f.nu_cs:.4f}{err}, "
+                              f"b = {f.b:.2f}" + (" (fixed)" if f.b_fixed else " (free)"))
+            axI[0].axhline(f.nu_cs, color=_mu_color(mu), ls=":", lw=0.6)
+        f = e.get("b1")
+        if f is not None:          # (f) what the rigid-branch law leaves
+            nu = np.array([t["nu_mean"] for t in sel])
+            axK.scatter(k, nu - f(I), c=[_mu_color(mu)], marker=mk, s=30,
+                        edgecolors=np.where(I <= I_max, "k", "0.6"), linewidths=0.6,
+                        label=f"mu = {mu:g}")
     for mu, ref in PAPER["cfbc_nu_c"].items():
-        if any(round(t["mu"], 6) == mu for t in pts):
-            axes[0].axhline(ref, color="0.3", ls="-.", lw=0.8,
-                            label=f"paper nu_c(mu={mu:g}) = {ref}")
-    for mu in sorted({round(t["mu"], 6) for t in pts}):
+        if mu in mus:
+            axI[0].axhline(ref, color="0.3", ls="-.", lw=0.8,
+                           label=f"paper nu_c(mu={mu:g}) = {ref}")
+    for mu in mus:
         key = next((kk for kk in ((mu, "all"), (mu, "48x48"), (mu, "24x24"),
                                   (mu, "12x12")) if "power" in static.get(kk, {})), None)
         if key is not None:
-            axes[0].axhline(static[key]["power"].nu_c, color=_mu_color(mu),
-                            ls=(0, (1, 3)), lw=0.9,
-                            label=f"static nu_c(mu={mu:g}, {key[1]}) = "
-                                  f"{static[key]['power'].nu_c:.3f}")
-    for ax, lab, title in ((axes[0], "steady <nu>", "(a) solid fraction"),
-                           (axes[1], "steady <Z>", "(b) coordination number"),
-                           (axes[2], "mu_eff = <sigma> / <N>", "(c) effective friction"),
-                           (axes[3], "eta", f"(d) spectral slope of sigma, f/gamma_dot in "
-                                            f"[{ETA_BAND[0]:g}, {ETA_BAND[1]:g}]")):
+            axI[0].axhline(static[key]["power"].nu_c, color=_mu_color(mu),
+                           ls=(0, (1, 3)), lw=0.9,
+                           label=f"static nu_c(mu={mu:g}, {key[1]}) = "
+                                 f"{static[key]['power'].nu_c:.3f}")
+    for ax, lab, title in ((axI[0], "steady <nu>", "(a) solid fraction"),
+                           (axI[1], "steady <Z>", "(b) coordination number"),
+                           (axI[2], "mu_eff = <sigma> / <N>", "(c) effective friction"),
+                           (axI[3], "eta", f"(d) spectral slope of sigma, f/gamma_dot in "
+                                           f"[{ETA_BAND[0]:g}, {ETA_BAND[1]:g}]")):
         ax.set_xscale("log")
         ax.set_xlabel("inertial number I")
         ax.set_ylabel(lab)
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
-        lo, hi = ax.get_xlim()
-        if hi > I_max:               # the inertial side the fit leaves out
+    lo, hi = axI[0].get_xlim()
+    if hi > I_max:                       # the inertial side the fit leaves out
+        for ax in axI:
             ax.axvspan(I_max, hi, color="0.93", zorder=0)
-            ax.set_xlim(lo, hi)
-    if not any(t["eta"] is not None for t in pts):
-        axes[3].text(0.5, 0.5, "no run resolves the band\n(steady part too short)",
-                     transform=axes[3].transAxes, ha="center", va="center", fontsize=8,
-                     color="0.3")
-    else:
-        for ref in (0.0, -2.0):          # the paper's white and f^-2 spectra
-            axes[3].axhline(ref, color="0.5", ls=":", lw=0.8)
-    axes[0].legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=1,
+        axI[0].set_xlim(lo, hi)
+    # (e) eta against N, one line per (mu, v)
+    have_eta = [t for t in pts if t["eta"] is not None]
+    for mu, v in sorted({(round(t["mu"], 6), t["velocity"]) for t in have_eta}):
+        sel = sorted((t for t in have_eta if (round(t["mu"], 6), t["velocity"]) == (mu, v)),
+                     key=lambda t: t["N"])
+        N = np.array([t["N"] for t in sel])
+        y = np.array([t["eta"] for t in sel])
+        u = np.unique(N)
+        line, = axN.plot(u, [y[N == n].mean() for n in u], "-", marker=_MU_MARKER.get(mu, "^"),
+                         ms=4, lw=0.9, label=f"mu = {mu:g}, v = {v:g}")
+        axN.plot(N, y, _MU_MARKER.get(mu, "^"), color=line.get_color(), ms=3, alpha=0.35)
+    for ax in (axI[3], axN):
+        if have_eta:
+            for ref in (0.0, -2.0):      # the paper's white and f^-2 spectra
+                ax.axhline(ref, color="0.5", ls=":", lw=0.8)
+        else:
+            ax.text(0.5, 0.5, "no run resolves the band\n(steady part too short)",
+                    transform=ax.transAxes, ha="center", va="center", fontsize=8,
+                    color="0.3")
+    axN.set_xscale("log")
+    if not have_eta:
+        n_all = np.array([t["N"] for t in pts])
+        axN.set_xlim(n_all.min() / 2, n_all.max() * 2)
+    axN.set_xlabel("applied normal stress N")
+    axN.set_ylabel("eta")
+    axN.set_title("(e) spectral slope against N (dotted: the paper's 0 and -2)", fontsize=10)
+    axN.grid(alpha=0.3)
+    if axN.get_legend_handles_labels()[0]:
+        axN.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2,
                    frameon=False)
-    axes[1].legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14),
-                   frameon=False)
-    if sc is not None:
-        fig.colorbar(ScalarMappable(norm=norm, cmap="viridis"), ax=list(axes),
-                     label="stiffness number kappa = k_n / N", shrink=0.9)
+    axK.set_xscale("log")
+    axK.axvline(kappa_min, color="0.5", ls="--", lw=0.8)
+    axK.axhline(0.0, color="0.5", lw=0.6)
+    axK.set_xlabel("stiffness number kappa = k_n / N")
+    axK.set_ylabel("<nu> - (nu_cs - a I)")
+    axK.set_title(f"(f) soft-grain correction (dashed: kappa = {kappa_min:g}; grey edge: "
+                  f"I > {I_max:g})", fontsize=10)
+    axK.grid(alpha=0.3)
+    if not axK.collections:
+        axK.text(0.5, 0.5, "no b = 1 fit", transform=axK.transAxes, ha="center",
+                 va="center", fontsize=8, color="0.3")
+    axI[0].legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2,
+                  frameon=False)
+    fig.colorbar(ScalarMappable(norm=norm, cmap="viridis"), ax=[axI[0], axI[1], axI[2]],
+                 label="stiffness number kappa = k_n / N", shrink=0.9)
     fig.suptitle(f"CFBC: every run against its inertial number, colour: kappa; fits of "
                  f"nu = nu_cs - a I^b on kappa >= {kappa_min:g} and I <= {I_max:g} (solid: "
-                 "b = 1, dashed: b free; black-edged points: within the cuts; shaded: I > "
-                 f"{I_max:g}; white dot: nu still drifting)", fontsize=10)
+                 "b = 1, dashed: b free)\nblack-edged points: within the cuts; shaded: "
+                 f"I > {I_max:g}; white dot: nu still drifting", fontsize=10)
     return _save(fig, Path(out_dir) / "fig5_inertial.png")
 
 

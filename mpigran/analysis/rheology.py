@@ -71,6 +71,11 @@ def _num(x):
     return None if x is None or not np.isfinite(x) else float(x)
 
 
+def _distinct_I(I, dex=0.05):
+    """Inertial numbers that differ by more than ``dex`` decades."""
+    return int(np.unique(np.round(np.log10(I) / dex)).size)
+
+
 def _fit_once(I, nu, b):
     """(nu_cs, a, b, cov) by least squares; b None: free (bounded to [0.05, 3])."""
     if b is not None:
@@ -110,9 +115,15 @@ def fit_inertial(I, nu, seeds=None, kappa=None, b=1.0, kappa_min=KAPPA_MIN, I_ma
     kappa = np.full(I.size, np.inf) if kappa is None else np.asarray(kappa, float)
     sel = np.isfinite(I) & np.isfinite(nu) & (I > 0) & (I <= I_max) & (kappa >= kappa_min)
     I, nu, seeds = I[sel], nu[sel], seeds[sel]
-    if I.size < (2 if b is not None else 4):
+    need = 2 if b is not None else 4
+    if I.size < need:
         raise ValueError(f"fit_inertial: {I.size} run(s) with kappa >= {kappa_min:g} and "
                          f"I <= {I_max:g}")
+    # seeds of one (v, N) differ in I by their h and radii only (~1%): count the distinct
+    # inertial numbers, not the runs, or a fit through one point's seeds extrapolates
+    if _distinct_I(I) < need:
+        raise ValueError(f"fit_inertial: the runs within the cuts sample {_distinct_I(I)} "
+                         f"distinct I (need {need}{' for b free' if b is None else ''})")
     nu_cs, a, bb, err = _fit_once(I, nu, b)
     fit = InertialFit(nu_cs, a, bb, *err, b_fixed=b is not None, n=int(I.size),
                       seeds=int(np.unique(seeds).size), kappa_min=kappa_min, I_max=I_max,
@@ -125,7 +136,7 @@ def fit_inertial(I, nu, seeds=None, kappa=None, b=1.0, kappa_min=KAPPA_MIN, I_ma
         for _ in range(int(n_boot)):
             idx = np.concatenate([groups[k] for k in rng.integers(0, useeds.size,
                                                                   useeds.size)])
-            if np.unique(I[idx]).size < (2 if b is not None else 4):
+            if _distinct_I(I[idx]) < need:
                 continue
             try:
                 samples.append(_fit_once(I[idx], nu[idx], b)[:3])
