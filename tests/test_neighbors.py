@@ -117,3 +117,40 @@ def test_narrow_periodic_box_wraps_large_grains_once():
     for rsplit in (0.3, 0.5, np.inf):
         pa, pb = find_pairs(G, C, ids, n, n, prm, SKIN, 0.0, L, True, rsplit)
         assert np.array_equal(listed(pa, pb, ids), want)
+
+
+@pytest.mark.parametrize("case", ["periodic", "strip"])
+def test_window_scan_and_stencil_scan_find_the_same_pairs(case):
+    """The two searches (cells one grain wide with a window per grain, used wherever it
+    fits, and the 3 x 3 stencil of wide cells, kept for narrow periodic boxes) give the
+    brute-force set, so which one runs never changes a list."""
+    from mpigran.kernels.neighbors import (_scan_windows, _scan_pairs, _windows_fit,
+                                           _global_order)
+    G, C, ids, prm, L = broad_packing(2500, 11)
+    n = ids.size
+    if case == "periodic":
+        xo, width, periodic, n_own, rows = 0.0, L, True, n, np.arange(n)
+    else:
+        halo = prm[K.P_CELL] + SKIN
+        lo, hi = 0.1 * L, 0.6 * L
+        u = (G[:, K.X] - lo) % L
+        own = np.flatnonzero(u < hi - lo)
+        ghost = np.flatnonzero((u >= hi - lo) & ((u < hi - lo + halo) | (u >= L - halo)))
+        rows = np.concatenate([own, ghost])
+        xo, width, periodic, n_own = lo - halo, hi - lo + 2 * halo, False, own.size
+    G, C, ids = G[rows], C[rows], ids[rows]
+    n_tot = rows.size
+    want = brute(G, ids, L, np.arange(n_own), np.arange(n_tot))
+    rmax = float(G[:, K.R].max())
+    for rsplit in (split_radius(G[:n_own, K.R], SKIN), np.inf, 0.4):
+        assert _windows_fit(width, periodic, rmax, rsplit, SKIN)
+        got = []
+        for scan in (_scan_windows, _scan_pairs):
+            pa = np.empty(40 * n_tot, np.int64)
+            pb = np.empty(40 * n_tot, np.int64)
+            m = scan(G, C, ids, n_own, n_tot, prm, SKIN, xo, width, periodic, rsplit, pa, pb)
+            assert m <= pa.size
+            qa, qb = _global_order(C, ids, n_own, n_tot, prm, pa[:m], pb[:m])
+            assert np.array_equal(listed(qa, qb, ids), want), (scan.__name__, rsplit)
+            got.append((qa, qb))
+        assert np.array_equal(got[0][0], got[1][0]) and np.array_equal(got[0][1], got[1][1])

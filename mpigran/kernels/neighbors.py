@@ -85,11 +85,13 @@ def find_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit=n
     pairs of two ghosts are left to their owners. ``rsplit``: grains larger than this are
     searched separately (``split_radius``). Returns (pa, pb) as int64 arrays."""
     cap = 4 * n_tot + 16
+    rmax = float(G[:n_tot, R].max()) if n_tot else 0.0
+    scan = (_scan_windows if _windows_fit(width, periodic, rmax, rsplit, skin)
+            else _scan_pairs)
     while True:
         pa = np.empty(cap, np.int64)
         pb = np.empty(cap, np.int64)
-        n = _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit,
-                        pa, pb)
+        n = scan(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit, pa, pb)
         if n <= cap:
             return _global_order(C, ids, n_own, n_tot, prm, pa[:n], pb[:n])
         cap = n
@@ -247,6 +249,152 @@ def _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit,
                                 pb[npair] = i
                         npair += 1
     return npair
+
+
+# search cells of the windowed scan, in units of the cutoff of two small grains
+# (2 rsplit + skin): about one mean grain wide for the bench states
+WINDOW_CELL = 0.45
+
+
+@njit(cache=True)
+def _scan_windows(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit, pa, pb):
+    """The pairs of ``_scan_pairs`` (the same set: the same distance test on the same
+    differences), found through cells about one grain wide and a window per grain: a
+    grain scans, in each row of cells its reach touches, the one run of consecutive
+    cells within its own cutoff R_i + R_max(small) + skin, forward of itself (its own
+    cell after it, the cells to its right in its row, the rows above). The runs are
+    contiguous in the cell-sorted arrays, so a grain's candidates are a few linear
+    sweeps, and a small grain's window is sized by its own radius, not by the largest:
+    half the distance tests of a 3 x 3 stencil of cells 2 R_max + skin wide. Large grains
+    (radius above ``rsplit``) scan the whole square within R_i + R_max + skin and take
+    their pairs with small grains and with later large ones. Needs a box at least
+    2 (2 R_max + skin) + 3 cells wide when periodic (the caller checks:
+    ``_windows_fit``). Fills pa, pb up to their size and returns the number of pairs."""
+    L = prm[P_L]
+    rmax = 0.0
+    for i in range(n_tot):
+        rmax = max(rmax, G[i, R])
+    rsplit = min(rsplit, rmax)
+    cs = WINDOW_CELL * (2.0 * rsplit + skin)
+    ncx = max(1, int(width / cs))
+    ncx, ncy, cell, start, items = _cell_grid(C, n_tot, L, xo, width, periodic, cs, ncx)
+    cwx = width / ncx
+    ymin = np.inf
+    for i in range(n_tot):
+        ymin = min(ymin, C[i, YREF])
+    sx = np.empty(n_tot)
+    sy = np.empty(n_tot)
+    sr = np.empty(n_tot)
+    big = np.empty(n_tot, np.bool_)
+    for p in range(n_tot):
+        i = items[p]
+        sx[p] = C[i, XREF]
+        sy[p] = C[i, YREF]
+        sr[p] = G[i, R] + skin
+        big[p] = G[i, R] > rsplit
+    # a margin far above rounding and far below a grain: the window of a grain must
+    # hold every cell a partner within the cutoff can sit in
+    tiny = 1e-9 * (cs + L * 1e-6)
+    cap = pa.size
+    hits = np.empty(n_tot + 1, np.int64)
+    npair = 0
+    for c in range(ncx * ncy):
+        cy = c // ncx
+        for p in range(start[c], start[c + 1]):
+            bp = big[p]
+            xi = sx[p]
+            yi = sy[p]
+            ri = sr[p] - skin
+            cut = ri + (rmax if bp else rsplit) + skin + tiny
+            u = xi - xo
+            if not periodic:
+                u -= L * np.floor(u / L)
+            clo = int(np.floor((u - cut) / cwx))
+            chi = int(np.floor((u + cut) / cwx))
+            rtop = min(int(np.floor((yi - ymin + cut) / cs)), ncy - 1)
+            rbot = cy
+            if bp:
+                rbot = max(int(np.floor((yi - ymin - cut) / cs)), 0)
+            if not periodic:
+                clo = max(clo, 0)
+                chi = min(chi, ncx - 1)
+            ghost_i = items[p] >= n_own
+            cx = c - cy * ncx
+            nh = 0
+            for yy in range(rbot, rtop + 1):
+                # the run of cells of this row: the whole window, or in a small grain's
+                # own row the cells after its own (its own cell from the grain after it)
+                a0 = clo
+                if yy == cy and not bp:
+                    a0 = cx
+                a1 = chi
+                # at most two pieces of consecutive cells (a periodic row wraps)
+                for piece in range(2):
+                    if piece == 0:
+                        lo_c = a0
+                        hi_c = a1
+                        if periodic and lo_c < 0:
+                            lo_c = 0
+                        if periodic and hi_c >= ncx:
+                            hi_c = ncx - 1
+                    else:
+                        if not periodic:
+                            break
+                        if a0 < 0:
+                            lo_c = a0 + ncx
+                            hi_c = ncx - 1
+                        elif a1 >= ncx:
+                            lo_c = 0
+                            hi_c = a1 - ncx
+                        else:
+                            break
+                    if hi_c < lo_c:
+                        continue
+                    q0 = start[yy * ncx + lo_c]
+                    q1 = start[yy * ncx + hi_c + 1]
+                    if yy == cy and not bp and piece == 0:
+                        q0 = p + 1
+                    # candidates branch-free into a buffer (whether one is close is
+                    # unpredictable; 10-18% faster), unsigned indices (no wraparound)
+                    for qq in range(np.uint64(q0), np.uint64(q1)):
+                        q = np.uint64(qq)
+                        dx = seam(xi - sx[q], L)
+                        dy = yi - sy[q]
+                        rc = ri + sr[q]
+                        hits[nh] = q
+                        nh += dx * dx + dy * dy < rc * rc
+            i = items[p]
+            for t in range(nh):
+                q = hits[t]
+                if big[q]:
+                    # a large partner: found from the large grain (the earlier of two
+                    # large ones)
+                    if not bp or q <= p:
+                        continue
+                j = items[q]
+                if ghost_i and j >= n_own:
+                    continue
+                if npair < cap:
+                    if ids[i] < ids[j]:
+                        pa[npair] = i
+                        pb[npair] = j
+                    else:
+                        pa[npair] = j
+                        pb[npair] = i
+                npair += 1
+    return npair
+
+
+def _windows_fit(width, periodic, rmax, rsplit, skin):
+    """Whether ``_scan_windows`` applies: a periodic box must be wide enough that no
+    window wraps onto itself."""
+    if not periodic:
+        return True
+    rs = min(rsplit, rmax)
+    cs = WINDOW_CELL * (2.0 * rs + skin)
+    ncx = int(width / cs)
+    reach = int(np.ceil((2.0 * rmax + skin) / cs)) + 2
+    return ncx >= 2 * reach + 3
 
 
 @njit(cache=True)
