@@ -159,6 +159,8 @@ def summary_rows(rows):
             "island_size_max": _num(c.get("island_size_max")),
             "spanning_fraction": _num(c.get("spanning_fraction")),
             "snapshots": int(c.get("snapshots", 0)),
+            "island_size_distribution": {str(k): int(m) for k, m in
+                                         c.get("island_size_distribution", {}).items()},
             "lasting": c.get("lasting") if c else None,
         })
     return out
@@ -360,8 +362,8 @@ def fig_gas_measures(cf_rows, cv_rows, out_dir, notes):
         notes.append("Gas and chain figure skipped: no shear run with contact snapshots.")
         return None
     nrow = (1 if cf else 0) + (1 if cv else 0)
-    fig = _new_figure(15, 4.3 * nrow + 0.5, layout="constrained")
-    axes = np.atleast_2d(fig.subplots(nrow, 3, squeeze=False))
+    fig = _new_figure(19, 4.3 * nrow + 0.5, layout="constrained")
+    axes = np.atleast_2d(fig.subplots(nrow, 4, squeeze=False))
     r = 0
     keys = (("gas_fraction", "gas fraction"), ("island_size_mean", "mean island size "
                                                                     "(grains)"),
@@ -388,8 +390,12 @@ def fig_gas_measures(cf_rows, cv_rows, out_dir, notes):
             ax.set_title(f"CFBC: {lab} (run means over snapshots)", fontsize=9)
             ax.grid(alpha=0.3)
         axes[r][2].set_ylim(-0.05, 1.05)
-        axes[r][2].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0),
-                          frameon=False)
+        axes[r][2].legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16),
+                          ncol=2, frameon=False)
+        mu, v, sel = _main_group(cf)
+        for n in sorted({t["N"] for t in sel}):
+            _size_distribution(axes[r][3], [t for t in sel if t["N"] == n], f"N = {n:g}")
+        _size_axes(axes[r][3], f"CFBC mu = {mu:g}, v = {v:g}: island sizes")
         r += 1
     if cv:
         nus = sorted({round(t["nu_mean"], 3) for t in cv})
@@ -412,12 +418,61 @@ def fig_gas_measures(cf_rows, cv_rows, out_dir, notes):
         axes[r][1].set_yscale("log")
         axes[r][2].set_ylim(-0.1, 1.1)
         axes[r][2].set_ylabel("spanning")
-        axes[r][2].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0),
-                          frameon=False)
+        axes[r][2].legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16),
+                          ncol=2, frameon=False)
+        for n in nus:
+            t = min((t for t in cv if round(t["nu_mean"], 3) == n),
+                    key=lambda t: (t["velocity"], t["seed"]))
+            _size_distribution(axes[r][3], [t], f"nu = {n:.3f}")
+        _size_axes(axes[r][3], "CVBC: island sizes (the runs drawn left)")
     fig.suptitle("Gas and chains (SPEC §8): load-bearing contacts fn > 0.1 N d and lasting "
                  "> 2 t_col; gas grains have none, chain grains two or more; islands: "
                  "gas grains joined by Laguerre neighbours", fontsize=10)
     return _save(fig, Path(out_dir) / "fig6_gas_chains.png")
+
+
+def _main_group(rows):
+    """(mu, v, rows) of the CFBC runs pictured per N: mu = 0.5 if present, and the
+    velocity with the most applied stresses (the lowest on a tie)."""
+    mus = {round(t["mu"], 6) for t in rows}
+    mu = 0.5 if 0.5 in mus else sorted(mus)[-1]
+    rows = [t for t in rows if round(t["mu"], 6) == mu]
+    nv = {}
+    for t in rows:
+        nv.setdefault(t["velocity"], set()).add(t["N"])
+    v = min(nv, key=lambda u: (-len(nv[u]), u))
+    return mu, v, [t for t in rows if t["velocity"] == v]
+
+
+def _size_distribution(ax, rows, label):
+    """The size distribution of the islands, pooled over the runs' snapshots."""
+    dist, snaps = {}, 0
+    for t in rows:
+        c = t.get("chains") or {}
+        snaps += c.get("snapshots", 0)
+        for k, m in c.get("island_size_distribution", {}).items():
+            dist[k] = dist.get(k, 0) + m
+    if not dist or not snaps:
+        return
+    k = np.array(sorted(dist))
+    m = np.array([dist[x] for x in k], float)
+    # octave bins [2^j, 2^(j+1)): islands per snapshot and per unit size, at the bin's
+    # geometric centre, so the sparse tail reads as a curve
+    j = np.floor(np.log2(k)).astype(int)
+    u = np.unique(j)
+    per = np.array([m[j == b].sum() for b in u]) / snaps / (2.0 ** u)
+    ax.plot(2.0 ** (u + 0.5), per, "o-", lw=0.9, ms=3.5, label=label)
+
+
+def _size_axes(ax, title):
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("island size s (grains)")
+    ax.set_ylabel("islands per snapshot per unit size")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
 
 
 def _island_faces(c):
@@ -442,15 +497,7 @@ def fig_islands(cf_rows, runs, out_dir, notes, max_panels=6):
         notes.append("Gas-island pictures skipped: no CFBC run with contact snapshots in "
                      "its shear stage.")
         return None, []
-    mus = {round(t["mu"], 6) for t in cands}
-    mu = 0.5 if 0.5 in mus else sorted(mus)[-1]
-    cands = [t for t in cands if round(t["mu"], 6) == mu]
-    # the velocity with the most applied stresses (the lowest on a tie)
-    nv = {}
-    for t in cands:
-        nv.setdefault(t["velocity"], set()).add(t["N"])
-    v = min(nv, key=lambda u: (-len(nv[u]), u))
-    cands = [t for t in cands if t["velocity"] == v]
+    mu, v, cands = _main_group(cands)
     by_n = {}
     for t in sorted(cands, key=lambda t: t["seed"]):
         by_n.setdefault(t["N"], t)
