@@ -24,6 +24,8 @@ import subprocess
 import tomllib
 from functools import cached_property
 
+import numpy as np
+
 # Bump a stage's number whenever its rule changes (what it does, when it ends, what it
 # reports): every ledger point made under the old rule is then rerun by the drivers.
 RULES = {
@@ -101,6 +103,30 @@ def _unplain(v):
     return v
 
 
+def _below(u, r):
+    """Area of a disk of radius r below the height u measured from its centre."""
+    u = np.clip(u, -r, r)
+    return u * np.sqrt(np.maximum(r * r - u * u, 0.0)) + r * r * (np.arcsin(u / r) + 0.5 * np.pi)
+
+
+def band_fractions(y, r, length, y_lo, y_hi, width=2.0):
+    """Solid fraction of the bands ``width`` thick next to each wall and of the interior
+    between them: the exact area of every disk inside each band (disks cut by a band's
+    edges count in part) over the band's area. y_lo, y_hi: the walls' inner tangent
+    lines."""
+    y, r = np.asarray(y, float), np.asarray(r, float)
+    edges = {"bottom": (y_lo, y_lo + width), "interior": (y_lo + width, y_hi - width),
+             "top": (y_hi - width, y_hi)}
+    out = {"width": float(width)}
+    for name, (a, b) in edges.items():
+        if b <= a:
+            out[name] = float("nan")
+            continue
+        area = np.sum(_below(b - y, r) - _below(a - y, r))
+        out[name] = float(area / (length * (b - a)))
+    return out
+
+
 def record(run_dir, study: str | None = None) -> dict:
     """The ledger record of a finished run directory."""
     from .io import open_run
@@ -128,6 +154,14 @@ def record(run_dir, study: str | None = None) -> dict:
     wall = None
     if "started" in status and "heartbeat" in status:
         wall = round(float(status["heartbeat"]) - float(status["started"]), 3)
+    final, walls = run.final, run.walls
+    if final and walls and "y" in walls:
+        wr = 0.5 * float(scene.get("walls", {}).get("grain_diameter", 1.0))
+        side = np.asarray(walls["side"])
+        wy = np.asarray(walls["y"], float)
+        rec["bands"] = band_fractions(final["y"], final["radius"], float(walls["length"][0]),
+                                      float(wy[side == 0].max()) + wr,
+                                      float(wy[side == 1].min()) - wr)
     rec.update({"ranks": int(run.attrs.get("ranks", 1)),
                 "version": run.attrs.get("mpigran_version"), "commit": prov.get("commit"),
                 "cpu": prov.get("cpu"), "host": prov.get("host"),

@@ -33,7 +33,7 @@ def test_record_matches_and_reruns_bitwise(tmp_path, monkeypatch, capsys):
     import mpigran
     run = mpigran.run(_static(), tmp_path / "run")
     rec = ledger.record(tmp_path / "run", "unit")
-    for key in ("name", "scene", "scene_hash", "protocol", "seed", "n_side", "mu", "nu",
+    for key in ("name", "scene", "scene_hash", "protocol", "seed", "n_side", "mu", "nu", "bands",
                 "ranks", "version", "commit", "cpu", "libraries", "wall_s", "steps",
                 "results"):
         assert key in rec, key
@@ -87,3 +87,19 @@ def test_not_a_ledger_file_is_a_one_line_error(tmp_path, capsys):
     assert len(err) == 1 and "not a ledger point file" in err[0]
     with pytest.raises(Exception):
         ledger.LedgerRun(bad)
+
+
+def test_band_fractions_add_up_to_the_layers():
+    """The bands' areas add up to every disk's area (disks cut by a band edge counted
+    in part on each side), and a disk wholly in one band counts only there."""
+    import numpy as np
+    rng = np.random.default_rng(1)
+    n, length, h = 200, 20.0, 20.0
+    r = rng.uniform(0.1, 0.9, n)
+    y = rng.uniform(r, h - r)                  # inside the layer
+    b = ledger.band_fractions(y, r, length, 0.0, h, width=2.0)
+    total = (2.0 * b["bottom"] + (h - 4.0) * b["interior"] + 2.0 * b["top"]) * length
+    assert abs(total - np.sum(np.pi * r * r)) < 1e-9 * total
+    one = ledger.band_fractions([1.0], [0.5], 10.0, 0.0, 10.0, width=2.0)
+    assert abs(one["bottom"] - np.pi * 0.25 / 20.0) < 1e-15
+    assert one["interior"] == 0.0 and one["top"] == 0.0
