@@ -179,7 +179,8 @@ def test_shear_sweeps_through_report(tmp_path):
         t = cfbc[n_app]
         # unit masses (the scene's default): rho_g = count / sum(pi R^2)
         rho = rad.size / (math.pi * (rad ** 2).sum())
-        I = t["velocity"] / t["h_mean"] * 2 * rad.mean() * math.sqrt(rho / n_app)
+        # d = 2 R̄ = 1, the scene's mean diameter (the unit of length)
+        I = t["velocity"] / t["h_mean"] * 1.0 * math.sqrt(rho / n_app)
         assert r["I"] == pytest.approx(I, rel=1e-9)
         assert r["kappa"] == pytest.approx(1.0 / n_app)
         if t["N_mean"] > 0:
@@ -196,6 +197,24 @@ def test_shear_sweeps_through_report(tmp_path):
     assert len(summ["cvbc"]["runs"]) == 1 and summ["cvbc"]["runs"][0]["gas_fraction"] is not None
     for name in ("fig5_inertial.png", "fig6_gas_chains.png", "fig7_gas_islands.png"):
         assert (out / name).stat().st_size > 10_000, name
+
+    # the same CFBC runs as results-ledger points (no arrays): I and kappa the same,
+    # from the compaction's nu l h instead of the radii; no series, so no eta and no
+    # gas measures
+    from mpigran import ledger
+    led = tmp_path / "ledger"
+    led.mkdir()
+    for info in by_n.values():
+        ledger.write_point(str(led / (os.path.basename(info.path) + ".json")),
+                           ledger.record(info.path, "cfbc_test"))
+    res2 = analysis.report([str(led)], str(tmp_path / "report_ledger"), n_boot=10)
+    rows2 = {r["N"]: r for r in json.loads(
+        (tmp_path / "report_ledger" / "summary.json").read_text())["cfbc"]["runs"]}
+    assert set(rows2) == set(rows) and res2["cfbc_measures"]
+    for n_app, r in rows2.items():
+        assert r["I"] == pytest.approx(rows[n_app]["I"], rel=1e-9)
+        assert r["kappa"] == rows[n_app]["kappa"]
+        assert r["eta"] is None and r["gas_fraction"] is None and r["steady"] is None
 
 
 def test_fit_inertial_recovers_nu_cs_and_bootstraps_seeds():

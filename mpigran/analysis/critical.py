@@ -34,20 +34,30 @@ ETA_BAND = (5.0, 50.0)
 _MU_MARKER = {0.5: "o", 0.0: "s"}
 
 
-def _radii(info):
+def _mass_area(info):
+    """(Σm, ΣπR²) of a run's grains: from its final radii and the scene's mass rule, or,
+    for a results-ledger point (no arrays), Σm = count × mass (either mass rule has mean
+    ``mass``) and ΣπR² = nu l h of its compaction result (l the scene's box length, or
+    h itself: compaction ends at h = l)."""
     fin = info.run.final or {}
     if "radius" in fin:
-        return np.asarray(fin["radius"], float)
-    if info.run.snapshots:
-        return np.asarray(info.run.snapshot(info.run.snapshots[-1])["radius"], float)
-    return None
+        return steady_mass_area(info.scene, fin["radius"])
+    mass = float(info.scene.get("grains", {}).get("mass", 1.0))
+    _, comp = info.result("compact")
+    length = info.scene.get("box", {}).get("length")
+    if comp and "nu" in comp and "h" in comp and info.count:
+        l = float(length) if length else float(comp["h"])
+        return info.count * mass, float(comp["nu"]) * l * float(comp["h"])
+    return float("nan"), float("nan")
 
 
 def eta_over_shear_band(info, kind, gamma_dot, band=ETA_BAND):
     """(eta, eta_err) of the Welch spectrum of sigma over the steady part, fitted over
     f in band × gamma_dot; (None, reason) when the run does not resolve that band."""
     mask, _, _ = _shear_rows(info, kind)
-    if mask is None or not (gamma_dot > 0):
+    if mask is None:
+        return None, "no series (a results-ledger point)"
+    if not (gamma_dot > 0):
         return None, "no shear rate"
     s = info.series
     m = _steady(mask)
@@ -84,20 +94,19 @@ def shear_measures(runs, kind, chains=True):
         row = dict(t)
         n_load = t["N_applied"] if kind == "shear_cfbc" else t["N_mean"]
         row["N"] = n_load
-        r = _radii(info)
         v, h = t["velocity"], t["h_mean"]
         if not np.isfinite(h):
             mask, _, _ = _shear_rows(info, kind)
             h = float(np.mean(info.series["h"][_steady(mask)])) if mask is not None \
                 else float("nan")
+        rate = info.stage(info.result(kind)[0]).get("shear_rate")
+        if not np.isfinite(v) and rate:           # a stage given by its shear rate
+            v = row["velocity"] = float(rate) * h
         row["gamma_dot"] = v / h if h > 0 else float("nan")
-        if r is not None and r.size:
-            m_sum, a_sum = steady_mass_area(info.scene, r)
-            d = 2.0 * float(r.mean())
-            row["I"] = inertial_number(v, h, n_load, m_sum, a_sum, d=d)
-        else:
-            d = None
-            row["I"] = float("nan")
+        # d = 2 R̄ of the scene (the unit x0 = 1 by default), as SPEC §1 defines it
+        d = 2.0 * float(info.scene.get("grains", {}).get("radius_mean", 0.5))
+        m_sum, a_sum = _mass_area(info)
+        row["I"] = inertial_number(v, h, n_load, m_sum, a_sum, d=d)
         kn = float(info.scene.get("contact", {}).get("kn", 1.0))
         row["kappa"] = stiffness_number(kn, n_load)
         row["mu_eff"] = (t["sigma_mean"] / t["N_mean"] if t["N_mean"] > 0
@@ -151,7 +160,8 @@ def summary_rows(rows):
             "I": _num(t["I"]), "kappa": _num(t["kappa"]), "nu_mean": _num(t["nu_mean"]),
             "nu_sem": _num(t["nu_sem"]), "Z_mean": _num(t["Z_mean"]),
             "mu_eff": _num(t["mu_eff"]), "eta": _num(t["eta"]),
-            "eta_err": _num(t["eta_err"]), "steady": bool(t.get("steady", False)),
+            "eta_err": _num(t["eta_err"]),
+            "steady": None if t.get("steady") is None else bool(t["steady"]),
             "gas_fraction": _num(c.get("gas_fraction")),
             "chain_fraction": _num(c.get("chain_fraction")),
             "islands_mean": _num(c.get("islands_mean")),
@@ -239,7 +249,7 @@ def fig_inertial(rows, fits, static, out_dir, notes, kappa_min=KAPPA_MIN, I_max=
         k = np.array([t["kappa"] for t in sel])
         mk = _MU_MARKER.get(mu, "^")
         used = (k >= kappa_min) & (I <= I_max)
-        drift = np.array([not t.get("steady", False) for t in sel])
+        drift = np.array([t.get("steady") is False for t in sel])
         for ax, key, err in ((axI[0], "nu_mean", "nu_sem"), (axI[1], "Z_mean", None),
                              (axI[2], "mu_eff", None), (axI[3], "eta", "eta_err")):
             y = np.array([np.nan if t[key] is None else t[key] for t in sel], float)

@@ -148,13 +148,14 @@ def report(dirs, out_dir, n_boot=100):
               f"{t['N_applied']:g}", _f(t["N_mean"]), _f(t.get("strain_end", np.nan), 3),
               f"{_f(t.get('nu_min', np.nan), 3)}–{_f(t.get('nu_max', np.nan), 3)}",
               _pm(t["nu_mean"], t["nu_std"], 4), _f(t["nu_sem"], 4),
-              _f(t.get("nu_drift", np.nan), 4) + ("" if t.get("steady", False) else " (!)"),
+              _f(t.get("nu_drift", np.nan), 4) + (" (!)" if t.get("steady") is False else ""),
               _pm(t["Z_mean"], t["Z_std"], 2), _f(t["Z_nr_mean"], 2)] + _paper_cfbc(t)
              for t in sorted(cf, key=lambda t: (t["mu"], t["velocity"], t["N_applied"]))]))
         md += ["", "nu drift: mean nu over the last quarter of the stage minus that over "
                "the third quarter; (!) marks a drift above max(3 sem, 0.002), i.e. a layer "
                "that has not reached its steady state within the stage."]
-        bad = [t for t in cf if not t.get("steady", False)]
+        # (a results-ledger point has no series: its drift is unknown, not flagged)
+        bad = [t for t in cf if t.get("steady") is False]
         if bad:
             notes.append(f"{len(bad)} CFBC run(s) not steady in the averaging window: " +
                          ", ".join(f"`{_label(t['path'])}` (nu "

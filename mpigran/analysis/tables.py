@@ -65,7 +65,9 @@ def shear_table(runs, kind):
     for r in runs:
         if kind not in r.kinds:
             continue
-        mask, idx, res = _shear_rows(r, kind)
+        mask, _, _ = _shear_rows(r, kind)
+        # the stage's results also without a series (a results-ledger point)
+        idx, res = r.result(kind)
         st = r.stage(idx)
         row = {"path": r.path, "name": r.name, "mu": r.mu, "size": r.size_label,
                "seed": r.seed, "velocity": float(res.get("velocity", st.get("velocity",
@@ -102,7 +104,8 @@ def cfbc_points(rows):
     out = []
     for n_app in sorted(by_n):
         ts = by_n[n_app]
-        n_steady = sum(bool(t.get("steady", False)) for t in ts)
+        # unknown (a results-ledger point, no series) counts as steady
+        n_steady = sum(t.get("steady") is not False for t in ts)
         p = {"N": n_app, "runs": len(ts), "steady": 2 * n_steady >= len(ts)}
         for key in ("nu", "Z"):
             m = np.array([t[key + "_mean"] for t in ts])
