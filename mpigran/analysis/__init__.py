@@ -23,7 +23,9 @@ One module a concern:
 - ``shear``    Fig. 1, 3, 4;
 - ``rheology`` inertial and stiffness numbers, the fit of nu = nu_cs - a I^b;
 - ``chains``   load-bearing contacts, chain and gas grains, gas islands, spanning;
-- ``report``   ``report()`` and the markdown summary.
+- ``critical`` per-run I, kappa, mu_eff, eta and gas/chain means; nu(I), the gas and
+  chain figures (SPEC §8);
+- ``report``   ``report()``, summary.md and summary.json.
 
 Everything a figure needs is computed by small functions (``load_runs``,
 ``static_table``, ``fit_power_law``, ``fit_jump``, ``bootstrap``, ``spectrum_slope``,
@@ -35,6 +37,7 @@ from .loading import PAPER, SHEAR, RunInfo, load_runs
 from .plotting import plot_scaling, plot_speed_vs_error
 from .rheology import InertialFit, fit_inertial, inertial_number, stiffness_number
 from .chains import ChainSnapshot, run_means, snapshot_chains
+from .critical import ETA_BAND, shear_measures
 from .report import report
 from .shear import fig_cfbc, fig_cfbc_chains, fig_cvbc, fig_force_chains
 from .spectra import SpectrumFit, cvbc_spectra, eta_by_point, spectrum_slope
@@ -76,4 +79,6 @@ __all__ = [
     "snapshot_chains",
     "run_means",
     "ChainSnapshot",
+    "shear_measures",
+    "ETA_BAND",
 ]
