@@ -156,3 +156,115 @@ def finite_size(rows, fits):
             ext[form] = extrapolate(Ls, y, e)
         out[mu] = {"sizes": sizes, "extrapolation": ext}
     return out
+
+
+def wall_bands(runs):
+    """{(mu, L): (mean of the two wall bands' nu minus the interior's, interior nu, n)}
+    over the static points that carry band fractions (ledger points; run directories
+    with a final state)."""
+    from ..ledger import band_fractions
+    acc = {}
+    for r in runs:
+        if "static" not in r.kinds:
+            continue
+        b = getattr(r.run, "rec", {}).get("bands") if hasattr(r.run, "rec") else None
+        if b is None and r.run.final and r.run.walls and "y" in r.run.walls:
+            w = r.run.walls
+            wr = 0.5 * float(r.scene.get("walls", {}).get("grain_diameter", 1.0))
+            side_ = np.asarray(w["side"])
+            wy = np.asarray(w["y"], float)
+            b = band_fractions(r.run.final["y"], r.run.final["radius"],
+                               float(w["length"][0]), float(wy[side_ == 0].max()) + wr,
+                               float(wy[side_ == 1].min()) - wr)
+        if not b:
+            continue
+        L = int(round(math.sqrt(r.count)))
+        acc.setdefault((r.mu, L), []).append((0.5 * (b["bottom"] + b["top"]) - b["interior"],
+                                              b["interior"]))
+    return {k: (float(np.mean([d for d, _ in v])), float(np.mean([i for _, i in v])), len(v))
+            for k, v in acc.items()}
+
+
+def fig_finite_size(fs, out_dir):
+    """nu_c(L) against 1/L for each mu and form, with the extrapolations; None when no mu
+    has two sizes."""
+    from .plotting import _mu_color, _new_figure, _save
+    mus = [mu for mu, e in fs.items() if len(e["sizes"]) >= 2]
+    if not mus:
+        return None
+    fig = _new_figure(11, 4.2, layout="constrained")
+    ax, aw = fig.subplots(1, 2)
+    marks = {"jump": "o", "power": "s", "seeds": "^"}
+    for mu in mus:
+        e = fs[mu]
+        Ls = np.array(sorted(e["sizes"]), float)
+        col = _mu_color(mu)
+        for form, m in marks.items():
+            if form == "seeds":
+                y = [e["sizes"][L]["seed_jump_mean"] for L in Ls.astype(int)]
+                err = [e["sizes"][L]["seed_jump_sem"] for L in Ls.astype(int)]
+            else:
+                y = [e["sizes"][L].get(form, {}).get("nu_c", np.nan) for L in Ls.astype(int)]
+                err = [e["sizes"][L].get(form, {}).get("nu_c_boot", np.nan)
+                       for L in Ls.astype(int)]
+            ax.errorbar(1.0 / Ls, y, yerr=np.nan_to_num(err), fmt=m, color=col,
+                        mfc="none" if form != "jump" else col, capsize=2,
+                        label=f"mu = {mu:g}, {form}")
+            ex = e["extrapolation"][form]
+            if np.isfinite(ex["nu_inf"]):
+                x = np.linspace(0, 1.0 / Ls.min(), 50)
+                lam = ex["lambda"] if np.isfinite(ex["lambda"]) else 1.0
+                ax.plot(x, ex["nu_inf"] - ex["c"] * x ** (1.0 / lam), color=col, lw=0.8,
+                        ls="-" if form == "seeds" else ":")
+        widths = [e["sizes"][L]["width"] for L in Ls.astype(int)]
+        aw.plot(Ls, widths, "o-", color=col, label=f"mu = {mu:g}")
+    ax.set_xlabel("1 / L (grains per side)")
+    ax.set_ylabel("nu_c(L)")
+    ax.set_xlim(left=0)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    aw.set_xscale("log")
+    aw.set_xlabel("L (grains per side)")
+    aw.set_ylabel("spread of the seeds' jumps")
+    aw.legend(fontsize=8)
+    fig.suptitle("Finite-size analysis of the static transition: lines nu_c(inf) - c L^(-1/lambda)")
+    return _save(fig, out_dir / "fig8_finite_size.png")
+
+
+def finite_size_md(fs, bands):
+    """Markdown of the finite-size analysis."""
+    def f(x, nd=4):
+        return "–" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
+    md = ["## Finite size: nu_c(L)", "",
+          "Per size L (grains per side): the jump form's nu_c and its bracket (all seeds "
+          "pooled), the paper's power law nu_c, the mean ± sem of the seeds' own jumps "
+          f"(largest nu with Z < {Z_RIGID:g} to the smallest with Z >= {Z_RIGID:g}) and "
+          "their spread (the transition's width at that size); the wall bands (two "
+          "grains thick) against the interior.", ""]
+    rows = []
+    for mu, e in fs.items():
+        for L, s in sorted(e["sizes"].items()):
+            jp, pw = s.get("jump", {}), s.get("power", {})
+            br = jp.get("bracket", [np.nan, np.nan])
+            db, inner, nb = bands.get((mu, L), (np.nan, np.nan, 0))
+            rows.append([f"{mu:g}", str(L), str(s["points"]), str(s["seeds"]),
+                         f"{f(jp.get('nu_c'))} ({f(br[0], 4)}, {f(br[1], 4)}]",
+                         f(pw.get("nu_c")),
+                         f"{f(s['seed_jump_mean'])} ± {f(s['seed_jump_sem'])}",
+                         f(s["width"]), f"{f(db, 3)} ({nb})" if nb else "–",
+                         f(inner) if nb else "–"])
+    md.append("| mu | L | points | seeds | jump nu_c (bracket) | power nu_c | seeds' jumps "
+              "| width | wall bands - interior (n) | interior nu |")
+    md.append("|" + "---|" * 10)
+    md += ["| " + " | ".join(r) + " |" for r in rows]
+    md += ["", "Extrapolation nu_c(L) = nu_c(inf) - c L^(-1/lambda) (lambda fitted with "
+           "four sizes or more, else the middle of fits at lambda = 0.5, 1, 2, whose spread "
+           "is in the error):", ""]
+    md.append("| mu | from | sizes | nu_c(inf) | c | lambda |")
+    md.append("|---|---|---|---|---|---|")
+    for mu, e in fs.items():
+        for form, ex in e["extrapolation"].items():
+            lam = f(ex["lambda"], 2) if np.isfinite(ex["lambda"]) else \
+                ("bounded " + "–".join(f"{x:g}" for x in ex.get("lambda_range", [])))
+            md.append(f"| {mu:g} | {form} | {', '.join(map(str, ex['sizes']))} | "
+                      f"{f(ex['nu_inf'])} ± {f(ex['nu_inf_err'])} | {f(ex['c'], 3)} | {lam} |")
+    return md + [""]

@@ -10,6 +10,7 @@ import numpy as np
 
 from .critical import (ETA_BAND, fig_gas_measures, fig_inertial, fig_islands, fit_summary,
                        inertial_fits, lasting_note, shear_measures, summary_rows)
+from .finite_size import fig_finite_size, finite_size, finite_size_md, wall_bands
 from .loading import PAPER, load_runs
 from .rheology import I_MAX, KAPPA_MIN
 from .shear import fig_cfbc, fig_cfbc_chains, fig_cvbc, fig_force_chains
@@ -96,6 +97,13 @@ def report(dirs, out_dir, n_boot=100):
         figures.append(p)
         md += ["## Fig. 2 — static packings", "", f"![fig2]({os.path.basename(p)})", ""]
         md += _static_md(rows, fits)
+    fsize = finite_size(rows, fits) if rows else {}
+    if any(len(e["sizes"]) >= 2 for e in fsize.values()):
+        p = fig_finite_size(fsize, out)
+        if p:
+            figures.append(p)
+            md += [f"![fig8]({os.path.basename(p)})", ""]
+        md += finite_size_md(fsize, wall_bands(runs))
 
     # ---- Fig 3
     cv = shear_table(runs, "shear_cvbc")
@@ -181,7 +189,11 @@ def report(dirs, out_dir, n_boot=100):
         md += _critical_md(runs, cfm, cvm, ifits, fits, out, figures, notes)
     summary = {"cfbc": {"runs": summary_rows(cfm), "inertial_fit": fit_summary(ifits),
                         "eta_band_over_shear_rate": list(ETA_BAND)},
-               "cvbc": {"runs": summary_rows(cvm)}}
+               "cvbc": {"runs": summary_rows(cvm)},
+               "static": {"finite_size": {f"{mu:g}": {"sizes": {str(L): v for L, v in
+                                                               e["sizes"].items()},
+                                                     "extrapolation": e["extrapolation"]}
+                                          for mu, e in fsize.items()}}}
     json_path = out / "summary.json"
     json_path.write_text(json.dumps(_json_clean(summary), indent=1, allow_nan=False))
 
