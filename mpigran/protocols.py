@@ -162,6 +162,26 @@ class StepStrain(Relax):
 
     def start(self, sim, prog):
         super().start(sim, prog)
+        self._measure_once(sim, prog)
+        self._begin_phase(sim, prog, "before")
+
+    def resume(self, sim, prog):
+        super().resume(sim, prog)
+        if "win" in prog:
+            return
+        # a checkpoint of the rule before SPEC §8 (KE test alone): the drift test starts
+        # from here, and a before phase that is already over has no drift on record
+        # (G_err unknown: converged = false)
+        self._measure_once(sim, prog)
+        prog["phase_step0"] = int(sim.engine.step)
+        prog["last_read"] = -1
+        prog["win"] = []
+        if prog.get("phase") == "after":
+            prog.setdefault("converged_before", False)
+            prog.update(steps_before=int(prog["phase_start"]), drift_before=math.nan,
+                        tolerance_before=math.nan, window_before=0, ke_before=math.nan)
+
+    def _measure_once(self, sim, prog):
         g = sim.engine.grains
         mass = sim.world.exact_sum(g.C[:g.n_own, K.M])
         c = sim.scene.contact
@@ -171,7 +191,6 @@ class StepStrain(Relax):
             tcol = math.pi / math.sqrt(2.0 * c.kn / m_mean)
         prog["mass"] = float(mass)
         prog["tcol"] = float(tcol)
-        self._begin_phase(sim, prog, "before")
 
     def _begin_phase(self, sim, prog, phase):
         prog["phase"] = phase

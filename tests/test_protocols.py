@@ -77,16 +77,17 @@ def test_static_protocol_loose_and_dense(tmp_path, mu):
 
 def test_shear_modulus_independent_of_step(tmp_path):
     """G = delta(sigma)/eps is the same for eps = 1e-6, 1e-5, 1e-4 within 5% (linear
-    response; SPEC §2), three steps applied one after another on one relaxed packing."""
-    # the residual stress of a relaxation must lie well below G eps = 2e-7 at eps = 1e-6:
-    # the default threshold (1e-14 per grain) leaves ~3e-7, so relax deeper here
-    steps = "".join(f'[[stages]]\ntype = "step_strain"\nstrain = {e}\nke_threshold = 1e-20\n'
+    response; SPEC §2), three steps applied one after another on one relaxed packing.
+    At the default settings: the residual stress of a phase ended by the KE test alone
+    (~3e-7 at 1e-14 per grain) exceeds G eps = 2e-7 at eps = 1e-6; SPEC §8's drift test
+    ends each phase when the stress has settled, to G_err <= 1% of G."""
+    steps = "".join(f'[[stages]]\ntype = "step_strain"\nstrain = {e}\n'
                     for e in (1e-6, 1e-5, 1e-4))
-    run(static_scene(0.88, 0.5, steps).with_overrides(["stages.1.ke_threshold=1e-20"]),
-        tmp_path)
+    run(static_scene(0.88, 0.5, steps), tmp_path)
     res = results(tmp_path)
     G = [res[f"{i}_step_strain"]["G"] for i in (2, 3, 4)]
-    assert all(r["converged"] for k, r in res.items() if "step_strain" in k)
+    assert all(r["converged"] and r["G_err"] <= 0.01 * abs(r["G"])
+               for k, r in res.items() if "step_strain" in k)
     assert min(G) > 0
     assert max(G) / min(G) < 1.05, G
 
