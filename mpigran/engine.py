@@ -17,7 +17,7 @@ from .kernels.loop import advance as _advance, local_forces, set_wall_forces, RE
 from .kernels.integrate import close_step
 from .kernels.contact import affine_shear as _affine_shear
 from .kernels.neighbors import (find_pairs, split_radius, find_wall_pairs, owned_order,
-                                nonzero_history,
+                                nonzero_history, carry_pair_history, carry_wall_history,
                                 history_table, lookup_history, max_jump2, id_set,
                                 lost_histories)
 
@@ -65,6 +65,13 @@ def stability_limit(kn, ks, gamma, m_min, r_min=None):
 # neighbours); refuse a dt above this fraction of the single-pair limit
 DENSE_SAFETY = 0.3
 
+# the grains are stored in the global order (memory locality) at every this many
+# neighbour-list builds, not at each: the order of the pair list, which alone decides
+# every grain's summation order, is the global one at every build whatever the storage
+# order (no bit depends on it), and sorting a sheared box moves nearly every row
+SORT_EVERY = 16
+_NO_HISTORY = (np.zeros(0, np.int64), np.zeros(0))
+
 
 class Engine:
     """The state of a run on one rank and the means to advance it.
@@ -109,6 +116,7 @@ class Engine:
         # radii never change: the neighbour search's split into small and large grains
         # is chosen once (it changes the cost of a search, never the list)
         self._rsplit = split_radius(grains.col(K.R), self.skin)
+        self._unsorted = SORT_EVERY
         if history is None:
             history = (np.zeros(0, np.int64), np.zeros(0))
         self.rebuild(history, from_refs=from_refs)
@@ -162,9 +170,19 @@ class Engine:
         """New neighbour lists from the current positions, or, with ``from_refs``, from
         the reference positions of the last build (a restart rebuilds exactly the list
         the interrupted run had)."""
-        if history is None:
-            history = self.history()
         g, w = self.grains, self.walls
+        carry = None
+        will_sort = self._unsorted + 1 >= SORT_EVERY
+        if history is None:
+            if not self.frictional:
+                history = _NO_HISTORY
+            elif self.domain is None and not will_sort:
+                # the grains keep their rows: the old lists' histories are merged into
+                # the new lists, both in the global order (no hash table)
+                carry = (self.pa, self.pb, self.S, self.wi, self.wk, self.WS)
+                history = _NO_HISTORY
+            else:
+                history = self.history()
         if not from_refs:
             n = g.n_own
             jump = max_jump2(g.G, g.C, n, self.L) > self.prm[K.P_CELL] ** 2
@@ -186,9 +204,12 @@ class Engine:
         if self.domain is not None:
             history = self.domain.migrate(self, history)
         self.ensure_force_capacity()
-        # F travels with its grains: it holds their energy audit, and their forces matter
-        # when a rebuild is asked for between two advances
-        g.permute_owned(owned_order(g.C, g.ids, g.n_own, self.prm), self.F)
+        self._unsorted += 1
+        if will_sort:
+            # F travels with its grains: it holds their energy audit, and their forces
+            # matter when a rebuild is asked for between two advances
+            g.permute_owned(owned_order(g.C, g.ids, g.n_own, self.prm), self.F)
+            self._unsorted = 0
         if self.domain is not None:
             self.domain.borders(self)
         self.ensure_force_capacity()
@@ -201,7 +222,12 @@ class Engine:
         self.WS = np.zeros(self.wi.size)
         keys, s = history
         lost = 0
-        if self.frictional and keys.size:
+        if carry is not None:
+            opa, opb, oS, owi, owk, oWS = carry
+            lost = carry_pair_history(g.ids, g.n_tot, opa, opb, oS, self.pa, self.pb,
+                                      self.S)
+            lost += carry_wall_history(w.ids, owi, owk, oWS, self.wi, self.wk, self.WS)
+        elif self.frictional and keys.size:
             tk, ts = history_table(keys, s)
             found = np.zeros(tk.size, np.bool_)
             f1 = lookup_history(g.ids[self.pa], g.ids[self.pb], tk, ts, self.S, found)

@@ -397,36 +397,26 @@ def _windows_fit(width, periodic, rmax, rsplit, skin):
     return ncx >= 2 * reach + 3
 
 
-@njit(cache=True)
 def _global_order(C, ids, n_own, n_tot, prm, pa, pb):
     """Put pairs in the global order: by the (cell row, id) key of their first grain,
-    then by the id of the second."""
+    then by the id of the second. The grains need not be stored in that order (they are
+    reordered only every few builds: ``SORT_EVERY``); numpy's stable sort of their keys,
+    nearly sorted, is close to linear."""
+    return _order_pairs(ids, n_tot, global_positions(C, ids, n_tot, prm), pa, pb)
+
+
+def global_positions(C, ids, n_tot, prm):
+    """Each grain's place in the global (cell row, id) order."""
     key = order_keys(C, ids, n_tot, prm)
     pos = np.empty(n_tot, np.int64)
-    ordered = True
-    for i in range(1, n_own):
-        if key[i] < key[i - 1]:
-            ordered = False
-            break
-    if not ordered:
-        order = np.argsort(key)
-        for o in range(n_tot):
-            pos[order[o]] = o
-    else:
-        # owned grains are stored in the global order already: merge in the few ghosts
-        gorder = np.argsort(key[n_own:]) + n_own
-        i = 0
-        j = 0
-        o = 0
-        ng = n_tot - n_own
-        while i < n_own or j < ng:
-            if j >= ng or (i < n_own and key[i] < key[gorder[j]]):
-                pos[i] = o
-                i += 1
-            else:
-                pos[gorder[j]] = o
-                j += 1
-            o += 1
+    pos[np.argsort(key, kind="stable")] = np.arange(n_tot)
+    return pos
+
+
+@njit(cache=True)
+def _order_pairs(ids, n_tot, pos, pa, pb):
+    """Counting sort of the pairs by the global position ``pos`` of their first grain,
+    then insertion sort of each grain's few partners by id."""
     off = np.zeros(n_tot + 1, np.int64)
     for k in range(pa.size):
         off[pos[pa[k]] + 1] += 1
@@ -451,6 +441,67 @@ def _global_order(C, ids, n_own, n_tot, prm, pa, pb):
                 f -= 1
             qb[f + 1] = v
     return qa, qb
+
+
+@njit(cache=True)
+def carry_pair_history(ids, n_tot, opa, opb, oS, pa, pb, S):
+    """S[k] = the shear displacement the old list (opa, opb, oS) held for the pair
+    (pa[k], pb[k]), 0 if none: both lists over the same rows (the grains were neither
+    reordered nor migrated in between) and in a global order, so each grain's pairs as
+    first grain are one run in each, in partner-id order: a merge of the two runs, with
+    no copy of the old list. Returns the number of nonzero old entries not found again."""
+    ostart = np.zeros(n_tot, np.int64)
+    oend = np.zeros(n_tot, np.int64)
+    nz = 0
+    for k in range(opa.size):
+        a = opa[k]
+        if k == 0 or opa[k - 1] != a:
+            ostart[a] = k
+        oend[a] = k + 1
+        if oS[k] != 0.0:
+            nz += 1
+    found = 0
+    e = 0
+    e1 = 0
+    for k in range(pa.size):
+        a = pa[k]
+        if k == 0 or pa[k - 1] != a:
+            e = ostart[a]
+            e1 = oend[a]
+        j = pb[k]
+        b = ids[j]
+        while e < e1 and ids[opb[e]] < b:
+            e += 1
+        if e < e1 and opb[e] == j:
+            v = oS[e]
+            S[k] = v
+            if v != 0.0:
+                found += 1
+            e += 1
+    return nz - found
+
+
+@njit(cache=True)
+def carry_wall_history(wids, owi, owk, oWS, wi, wk, WS):
+    """The same for the wall contacts, whose lists are both in (grain row, wall id)
+    order. Returns the number of nonzero old entries not found again."""
+    nz = 0
+    for e in range(owi.size):
+        if oWS[e] != 0.0:
+            nz += 1
+    found = 0
+    e = 0
+    for t in range(wi.size):
+        i = wi[t]
+        w = wids[wk[t]]
+        while e < owi.size and (owi[e] < i or (owi[e] == i and wids[owk[e]] < w)):
+            e += 1
+        if e < owi.size and owi[e] == i and owk[e] == wk[t]:
+            if oWS[e] != 0.0:
+                WS[t] = oWS[e]
+                found += 1
+            e += 1
+    return nz - found
 
 
 def owned_order(C, ids, n_own, prm):
