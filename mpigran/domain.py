@@ -16,7 +16,8 @@ from .kernels.exact import exact_sum, exact_partials, fix_merge_ranks, FIX_LEN
 from .kernels import layout as K
 from .kernels.integrate import open_step, close_step, walls_open, walls_close
 from .kernels.loop import local_forces
-from .kernels.neighbors import id_set, keys_touching, pack_rows, unpack_rows
+from .kernels.neighbors import (id_set, keys_touching, pack_rows, unpack_rows, histories_to,
+                                fill_holes)
 
 
 class World:
@@ -185,10 +186,13 @@ class StripDomain:
                       mine.size)
 
     # ---- migration and ghosts (at neighbour-list builds) -------------------------------
-    def migrate(self, e, history):
+    def migrate(self, e, history, aligned=False):
         """Send owned grains whose build position left the strip to their new owner,
         with their shear histories (partner id, s) and audit accumulators. Returns the
-        history table extended by what the migrants brought."""
+        history table extended by what the migrants brought. ``aligned``: the history is
+        ``e.history()`` of the current lists, so the histories leaving with a grain are
+        found from the lists' rows (``histories_to``) rather than by looking every key
+        up in a set of the migrants' ids."""
         g = e.grains
         n = g.n_own
         dest = self.owner(g.C[:n, K.XREF])
@@ -201,21 +205,27 @@ class StripDomain:
             raise SimulationError(
                 f"step {e.step}: grain(s) {bad[:5].tolist()} moved farther than a strip "
                 "since the last neighbour-list build")
+        if aligned:
+            drow = np.full(g.n_tot, -1, np.int64)
+            drow[:n][away] = dest[away]
         out = {}
         for r in self.neighbours:
             sel = np.nonzero(dest == r)[0]
-            hk = keys_touching(keys, id_set(g.ids[sel]))
+            if aligned:
+                hk = histories_to(drow, r, e.pa, e.pb, e.S, e.wi, e.WS)
+            else:
+                hk = keys_touching(keys, id_set(g.ids[sel]))
             out[r] = (g.ids[sel].copy(), g.G[sel].copy(), g.C[sel].copy(), e.F[sel].copy(),
                       keys[hk], s[hk])
         nleave = int(away.sum())
         self.migrated += nleave
         if nleave:
-            stay = np.nonzero(~away)[0]
-            g.G[:stay.size] = g.G[stay]
-            g.C[:stay.size] = g.C[stay]
-            e.F[:stay.size] = e.F[stay]
-            g.ids[:stay.size] = g.ids[stay]
-            g.n_own = stay.size
+            # the leavers' rows are filled from the end (the storage order decides no bit)
+            keep = ~away
+            fill_holes(g.G, keep, n)
+            fill_holes(g.C, keep, n)
+            fill_holes(e.F, keep, n)
+            g.n_own = fill_holes(g.ids.reshape(-1, 1), keep, n)
         g.n_ghost = 0
         received = self._exchange(out)
         allk, alls = [keys], [s]

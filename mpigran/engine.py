@@ -173,6 +173,7 @@ class Engine:
         g, w = self.grains, self.walls
         carry = None
         will_sort = self._unsorted + 1 >= SORT_EVERY
+        aligned = history is None
         if history is None:
             if not self.frictional:
                 history = _NO_HISTORY
@@ -202,7 +203,7 @@ class Engine:
             w.state[:, K.WYREF] = w.state[:, K.WY]
             w.state[:, K.WOFFREF] = w.state[:, K.WOFF]
         if self.domain is not None:
-            history = self.domain.migrate(self, history)
+            history = self.domain.migrate(self, history, aligned and self.frictional)
         self.ensure_force_capacity()
         self._unsorted += 1
         if will_sort:

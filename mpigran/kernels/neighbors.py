@@ -628,6 +628,53 @@ def nonzero_history(ids, pa, pb, S, wi, wk, WS, wids):
     return keys, s
 
 
+@njit(cache=True)
+def histories_to(dest, r, pa, pb, S, wi, WS):
+    """Mask over the keys of ``nonzero_history`` (same lists, same order: nonzero pairs in
+    list order, then nonzero wall contacts) of the histories that touch a grain whose
+    row has ``dest`` r: those that go with the grains migrating to rank r. ``dest``: the
+    destination rank of every row (-1 for rows that stay or are ghosts)."""
+    n = 0
+    for k in range(pa.size):
+        if S[k] != 0.0:
+            n += 1
+    for k in range(wi.size):
+        if WS[k] != 0.0:
+            n += 1
+    out = np.zeros(n, np.bool_)
+    n = 0
+    for k in range(pa.size):
+        if S[k] != 0.0:
+            out[n] = dest[pa[k]] == r or dest[pb[k]] == r
+            n += 1
+    for k in range(wi.size):
+        if WS[k] != 0.0:
+            out[n] = dest[wi[k]] == r
+            n += 1
+    return out
+
+
+@njit(cache=True)
+def fill_holes(A, stay_mask, n):
+    """Compact rows [0, n) of A onto the rows whose mask is set, moving rows from the
+    end into the holes (the storage order is free: no bit depends on it). Returns the
+    new row count; the same calls on several arrays move the same rows."""
+    lo = 0
+    hi = n - 1
+    while True:
+        while lo <= hi and stay_mask[lo]:
+            lo += 1
+        while hi >= lo and not stay_mask[hi]:
+            hi -= 1
+        if lo >= hi:
+            break
+        for c in range(A.shape[1]):
+            A[lo, c] = A[hi, c]
+        lo += 1
+        hi -= 1
+    return lo
+
+
 @njit(cache=True, inline="always")
 def _slot(key, mask):
     # Fibonacci hashing of the 64-bit key
