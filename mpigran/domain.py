@@ -164,6 +164,9 @@ class StripDomain:
                        "steps": 0}
         self.comm = world.comm
         self._wall_buf = np.zeros((self.P, 4, FIX_LEN), np.int64)
+        # the step's one collective: wall accumulators and the displacement check
+        self._step_send = np.zeros((5, FIX_LEN), np.int64)
+        self._step_recv = np.zeros((self.P, 5, FIX_LEN), np.int64)
         self._dmax = np.zeros(1)
         self._dmax_all = np.zeros(1)
 
@@ -314,9 +317,14 @@ class StripDomain:
 
     def advance(self, e, nsteps):
         """The single-rank compiled loop, step by step, with the exchanges between.
-        ``self.timers`` accumulates seconds spent in compute kernels, the halo refresh,
-        rebuilds (migration, ghosts, lists) and global reductions; what the loop costs
-        beyond them is Python overhead."""
+        One collective per step: the grains' closing half kick and next drift need no
+        wall force, so they run before the wall-force reduction, and each rank's largest
+        displacement since the last build (the rebuild decision of the next step) rides
+        with its wall accumulators in the same Allgather (a non-negative float's bits
+        order as an integer's). ``self.timers`` accumulates seconds spent in compute
+        kernels, the halo refresh, rebuilds (migration, ghosts, lists) and global
+        reductions (waiting for the other ranks included); what the loop costs beyond
+        them is Python overhead."""
         g, w = e.grains, e.walls
         nsteps = int(nsteps)
         if nsteps <= 0:
@@ -327,15 +335,17 @@ class StripDomain:
         d = open_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional)
         dw = walls_open(w.state, e.prm)
         t1 = clock()
+        self._dmax[0] = d
+        self.comm.Allreduce(self._dmax, self._dmax_all, op=MPI.MAX)
+        need = self._dmax_all[0] > e._lim2 or dw > e._lim2
+        t2 = clock()
         tm["compute"] += t1 - t0
+        tm["reduce"] += t2 - t1
+        send = self._step_send
+        recv = self._step_recv
+        nacc = e.accs.shape[0]
         for k in range(nsteps):
-            t0 = clock()
-            # buffer-based (a pickled allreduce of one float costs 5x more here)
-            self._dmax[0] = d
-            self.comm.Allreduce(self._dmax, self._dmax_all, op=MPI.MAX)
-            need = self._dmax_all[0] > e._lim2 or dw > e._lim2
             t1 = clock()
-            tm["reduce"] += t1 - t0
             if need:
                 e.rebuild()
                 t2 = clock()
@@ -350,15 +360,20 @@ class StripDomain:
             local_forces(g.G, e.F, g.n_tot, e.pa, e.pb, e.S, e.wi, e.wk, e.WS, w.gx,
                          w.side, w.state, e.prm, e.frictional, e.accs, e.prm[K.P_DT],
                          e.audit_rows, clear_from)
-            t3 = clock()
-            self.reduce_wall_forces(w.state, e.accs)
-            t4 = clock()
             e.step += 1
             last = k == nsteps - 1
             d = close_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional, not last, True)
+            send[:nacc] = e.accs
+            send[nacc, 0] = np.float64(d).view(np.int64)
+            t3 = clock()
+            self.comm.Allgather(send, recv)
+            fix_merge_ranks(recv[:, :nacc], w.state, K.WFX, K.WFY)
+            dmax = recv[:, nacc, 0].view(np.float64).max()
+            t4 = clock()
             walls_close(w.state, e.prm)
             if not last:
                 dw = walls_open(w.state, e.prm)
+            need = dmax > e._lim2 or dw > e._lim2
             t5 = clock()
             tm["compute"] += (t3 - t2) + (t5 - t4)
             tm["reduce"] += t4 - t3
