@@ -362,7 +362,8 @@ class StripDomain:
                          e.audit_rows, clear_from)
             e.step += 1
             last = k == nsteps - 1
-            d = close_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional, not last, True)
+            d = close_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional, not last, True,
+                           e.audit_rows)
             send[:nacc] = e.accs
             send[nacc, 0] = np.float64(d).view(np.int64)
             t3 = clock()

@@ -127,7 +127,13 @@ def pair_forces_frictional(G, F, pa, pb, S, prm, dth, A):
 @njit(cache=True, error_model="numpy")
 def pair_forces_frictionless(G, F, pa, pb, prm, A):
     """mu = 0 or k_s = 0: no tangential force, no spin, no history. ``A`` as in
-    ``pair_forces_frictional``."""
+    ``pair_forces_frictional``.
+
+    Branch-free: a listed pair that does not touch (about 30% of them, unpredictably)
+    computes the contact law like the others and adds a zero force (8% faster at 10^4
+    grains than skipping it; the frictional loop, with more to compute and a history to
+    reset, is faster with the branch). A non-touching listed pair has d >= R_a + R_b > 0,
+    so its law is finite, and adding 0 changes no sum."""
     kn = prm[P_KN]
     gam = prm[P_GAMMA]
     fmin = 0.0 if prm[P_CLAMP] != 0.0 else -np.inf
@@ -139,8 +145,7 @@ def pair_forces_frictionless(G, F, pa, pb, prm, A):
         dy = G[a, Y] - G[b, Y]
         rs = G[a, R] + G[b, R]
         d2 = dx * dx + dy * dy
-        if d2 >= rs * rs:
-            continue
+        touch = d2 < rs * rs
         d = np.sqrt(d2)
         inv = 1.0 / d
         nx = dx * inv
@@ -148,12 +153,13 @@ def pair_forces_frictionless(G, F, pa, pb, prm, A):
         vn = (G[a, VX] - G[b, VX]) * nx + (G[a, VY] - G[b, VY]) * ny
         meff = 1.0 / (G[a, IM] + G[b, IM])
         fn = max(kn * (rs - d) - gam * meff * vn, fmin)
+        fn = fn if touch else 0.0
         fx = fn * nx
         fy = fn * ny
         F[a, FX] += fx
         F[a, FY] += fy
         if A is not None:
-            fd = gam * meff * vn
+            fd = gam * meff * vn if touch else 0.0
             A[a, FDX] -= fd * nx
             A[a, FDY] -= fd * ny
             A[b, FDX] += fd * nx

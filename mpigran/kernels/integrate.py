@@ -11,7 +11,7 @@ from numba import njit
 from .layout import (X, Y, VX, VY, W, R, IM, II, FX, FY, TQ, FDX, FDY, A_DAMP, M, XREF,
                      YREF, A_VISC, P_DT, P_L, P_VISC,
                      WY, WVX, WVY, WOFF, WMASS, WMODE, WNSTRESS, WFX, WFY, WYREF, WOFFREF,
-                     WWORK, FREE_X, CFBC, N_STEP_ACC)
+                     WWORK, FREE_X, CFBC)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -35,7 +35,7 @@ def _drift(G, C, i, vx, vy, dt, L):
 
 
 @njit(cache=True, error_model="numpy")
-def close_step(G, F, C, n_own, prm, frictional, fused, kick):
+def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None):
     """Turn the accumulated contact forces into totals (contacts, then the background
     viscous force), close the step with a half kick and, if ``fused``, open the next
     (half kick, drift, wrap). Returns the largest squared displacement since the last
@@ -48,7 +48,11 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick):
     would book a first-order surplus of its own, ~2.5% of a pair's loss at t_col/50).
 
     A fused pass leaves the owned rows' per-step accumulators cleared for the next force
-    evaluation (the totals are spent by then): one pass over F less per step."""
+    evaluation (the totals are spent by then): one pass over F less per step.
+
+    ``A``: ``F`` when the force kernels accumulate the energy audit, or None: then the
+    dashpot columns FDX, FDY stay zero (cleared once by the first force evaluation of
+    an advance) and numba compiles a pass that neither books nor clears them."""
     h = 0.5 * prm[P_DT]
     dt = prm[P_DT]
     L = prm[P_L]
@@ -86,7 +90,8 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick):
         vyh = vy
         vx = vx + h * fx * im
         vy = vy + h * fy * im
-        F[i, A_DAMP] -= (F[i, FDX] * vx + F[i, FDY] * vy) * dt
+        if A is not None:
+            A[i, A_DAMP] -= (A[i, FDX] * vx + A[i, FDY] * vy) * dt
         if c != 0.0:
             C[i, A_VISC] += cm * (vxh * vx + vyh * vy) * dt
         if frictional:
@@ -103,8 +108,12 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick):
                 dmax = d2
             if frictional:
                 w = w + h * tq * ii
-            for col in range(N_STEP_ACC):
-                F[i, col] = 0.0
+            F[i, FX] = 0.0
+            F[i, FY] = 0.0
+            F[i, TQ] = 0.0
+            if A is not None:
+                A[i, FDX] = 0.0
+                A[i, FDY] = 0.0
         G[i, VX] = vx
         G[i, VY] = vy
         if frictional:

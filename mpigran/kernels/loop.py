@@ -63,10 +63,10 @@ def advance(G, F, C, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictio
         set_wall_forces(Wst, accs)
         done += 1
         if done == nsteps:
-            close_step(G, F, C, n_own, prm, frictional, False, True)
+            close_step(G, F, C, n_own, prm, frictional, False, True, A)
             walls_close(Wst, prm)
             return done, DONE
-        d = close_step(G, F, C, n_own, prm, frictional, True, True)
+        d = close_step(G, F, C, n_own, prm, frictional, True, True, A)
         walls_close(Wst, prm)
         dw = walls_open(Wst, prm)
         if d > lim2 or dw > lim2:
