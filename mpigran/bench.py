@@ -34,6 +34,7 @@ def bench(scene, steps, warmup=50):
     e.advance(warmup)           # compiles (or loads) every kernel
     w.barrier()
     r0 = e.rebuilds
+    s0 = e.rebuild_seconds
     if e.domain is not None:
         for k in e.domain.timers:
             e.domain.timers[k] = 0.0 if k != "steps" else 0
@@ -50,7 +51,11 @@ def bench(scene, steps, warmup=50):
     out["height"] = e.walls.h
     out["rmax"] = float(e.prm[K.P_CELL] - e.skin) / 2.0
     out["skin"] = e.skin
-    if e.domain is not None:
+    if e.domain is None:
+        # the share of the stepping loop spent rebuilding lists (one rank: timed around
+        # each rebuild; several: the slowest rank's split below)
+        out["rebuild_share"] = round((e.rebuild_seconds - s0) / dt, 4)
+    else:
         out["ghosts_per_rank"] = w.max(int(e.grains.n_ghost))
         # per-step split on the slowest rank: kernels, halo refresh, rebuilds, global
         # reductions (waiting for other ranks included), and Python overhead (the rest)
@@ -61,4 +66,5 @@ def bench(scene, steps, warmup=50):
             per = {k: 1e6 * v / steps for k, v in slow.items() if k != "steps"}
             per["python"] = 1e6 * dt / steps - sum(per.values())
             out["us_per_step"] = {k: round(v, 2) for k, v in per.items()}
+            out["rebuild_share"] = round(per["rebuild"] * steps / 1e6 / dt, 4)
     return out if w.root else None

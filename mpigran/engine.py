@@ -8,6 +8,7 @@ wall-force reduction in between (``domain.py``). Either way the arithmetic per g
 per pair is the same, which is what makes trajectories rank-count invariant.
 """
 import math
+import time
 
 import numpy as np
 
@@ -107,6 +108,7 @@ class Engine:
         self.accs = np.zeros((4, FIX_LEN), np.int64)
         self.step = 0
         self.rebuilds = 0
+        self.rebuild_seconds = 0.0      # one rank: wall-clock time in rebuilds (bench)
         self._lim2 = (0.5 * skin) ** 2
         empty = np.zeros(0, np.int64)
         self.pa = self.pb = self.wi = self.wk = empty
@@ -324,7 +326,9 @@ class Engine:
             remaining -= done
             self.step += done
             if status == REBUILD:
+                t0 = time.perf_counter()
                 self.rebuild()
+                self.rebuild_seconds += time.perf_counter() - t0
                 phase = 1
             else:
                 phase = 0

@@ -54,8 +54,16 @@ def main():
     ap.add_argument("--ranks", nargs="+", type=int, default=[1, 2])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--mu", type=float, default=0.5)
+    ap.add_argument("--steps", nargs="+", default=[], metavar="STATE=N",
+                    help="steps per run of a state (default: " +
+                    ", ".join(f"{k}={v}" for k, v in STEPS.items()) + ")")
+    ap.add_argument("--no-audit", action="store_true",
+                    help="skip the runs with the energy audit (the like-for-like runs only)")
     ap.add_argument("--out")
     a = ap.parse_args()
+    for item in a.steps:
+        st, n = item.split("=")
+        STEPS[st] = int(n)
     if shutil.which("lmp") is None:
         sys.exit("LAMMPS not found: apt-get install -y lammps")
     tmp = tempfile.mkdtemp()
@@ -72,29 +80,40 @@ def main():
                 res = mpigran(st, p, STEPS[st], a.mu, audit=False)
                 mr.append(res["particle_steps_per_s"])
                 extra = res
-                ar.append(mpigran(st, p, STEPS[st], a.mu, audit=True)["particle_steps_per_s"])
+                if not a.no_audit:
+                    ar.append(mpigran(st, p, STEPS[st], a.mu, audit=True)
+                              ["particle_steps_per_s"])
+                else:
+                    ar.append(float("nan"))
             row = {"state": st, "grains": extra["grains"], "ranks": p, "steps": STEPS[st],
                    "lammps_best": max(lr), "lammps_median": statistics.median(lr),
                    "mpigran_best": max(mr), "mpigran_median": statistics.median(mr),
                    "audit_best": max(ar), "audit_median": statistics.median(ar),
-                   "us_per_step": extra.get("us_per_step")}
+                   "us_per_step": extra.get("us_per_step"),
+                   "rebuild_share": extra.get("rebuild_share"),
+                   "rebuilds": extra.get("rebuilds")}
             row["ratio_best"] = row["mpigran_best"] / row["lammps_best"]
             row["ratio_median"] = row["mpigran_median"] / row["lammps_median"]
             row["audit_ratio_best"] = row["audit_best"] / row["lammps_best"]
             rows.append(row)
             print(json.dumps(row), flush=True)
-    lines = [f"mu = {a.mu}, free-grain steps per second (M/s), best and median of {a.repeat} "
+    cpu = next((ln.split(":", 1)[1].strip() for ln in
+                subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines()
+                if ln.startswith("Model name")), "?")
+    lines = [f"CPU: {cpu}. "
+             f"mu = {a.mu}, free-grain steps per second (M/s), best and median of {a.repeat} "
              "alternating runs; mpigran without the energy audit (the same work as LAMMPS), "
              "and with it (the default)", "",
              "| state | grains | ranks | LAMMPS best | mpigran best | ratio | LAMMPS median "
-             "| mpigran median | ratio | with audit best | ratio |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| mpigran median | ratio | with audit best | ratio | rebuild share |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['state']} | {r['grains']} | {r['ranks']} | {r['lammps_best']/1e6:.2f} "
                      f"| {r['mpigran_best']/1e6:.2f} | {r['ratio_best']:.2f} "
                      f"| {r['lammps_median']/1e6:.2f} | {r['mpigran_median']/1e6:.2f} "
                      f"| {r['ratio_median']:.2f} | {r['audit_best']/1e6:.2f} "
-                     f"| {r['audit_ratio_best']:.2f} |")
+                     f"| {r['audit_ratio_best']:.2f} "
+                     f"| {100 * (r['rebuild_share'] or 0):.1f}% |")
     text = "\n".join(lines) + "\n"
     print(text)
     if a.out:
