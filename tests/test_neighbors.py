@@ -154,3 +154,25 @@ def test_window_scan_and_stencil_scan_find_the_same_pairs(case):
             assert np.array_equal(listed(qa, qb, ids), want), (scan.__name__, rsplit)
             got.append((qa, qb))
         assert np.array_equal(got[0][0], got[1][0]) and np.array_equal(got[0][1], got[1][1])
+
+
+def test_global_positions_by_cell_and_by_sort_agree():
+    """Each grain's place in the global order, by counting into cells (the cells span a
+    few times the grains) or by sorting the keys (a rank whose cells span far more:
+    many strips), is the rank of its (cell, id) key."""
+    from mpigran.kernels.neighbors import global_positions, _positions_by_cell
+    G, C, ids, prm, L = broad_packing(3000, 4)
+    n = ids.size
+    want = np.empty(n, np.int64)
+    want[np.argsort(order_keys(C, ids, n, prm))] = np.arange(n)
+    assert _positions_by_cell(order_keys(C, ids, n, prm), np.empty(n, np.int64))
+    assert np.array_equal(global_positions(C, ids, n, prm), want)
+    # a few grains at the far ends of a tall box: the cells span too much to count
+    few = np.array([0, 1, 2, 3])
+    C2 = C[few].copy()
+    C2[0, K.YREF] = 1000.0
+    k2 = order_keys(C2, ids[few], 4, prm)
+    assert not _positions_by_cell(k2, np.empty(4, np.int64))
+    want2 = np.empty(4, np.int64)
+    want2[np.argsort(k2)] = np.arange(4)
+    assert np.array_equal(global_positions(C2, ids[few], 4, prm), want2)

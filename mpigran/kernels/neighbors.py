@@ -252,20 +252,22 @@ def _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit,
 
 
 # search cells of the windowed scan, in units of the cutoff of two small grains
-# (2 rsplit + skin): about one mean grain wide for the bench states
-WINDOW_CELL = 0.45
+# (2 rsplit + skin): about two mean grains wide for the bench states. Measured on them
+# (0.35 to 1.6): smaller cells mean fewer distance tests but more, shorter runs; 0.8 is
+# 7% faster than 0.45 and 10% faster than 1.6
+WINDOW_CELL = 0.8
 
 
 @njit(cache=True)
 def _scan_windows(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit, pa, pb):
     """The pairs of ``_scan_pairs`` (the same set: the same distance test on the same
-    differences), found through cells about one grain wide and a window per grain: a
+    differences), found through cells about two grains wide and a window per grain: a
     grain scans, in each row of cells its reach touches, the one run of consecutive
     cells within its own cutoff R_i + R_max(small) + skin, forward of itself (its own
     cell after it, the cells to its right in its row, the rows above). The runs are
     contiguous in the cell-sorted arrays, so a grain's candidates are a few linear
     sweeps, and a small grain's window is sized by its own radius, not by the largest:
-    half the distance tests of a 3 x 3 stencil of cells 2 R_max + skin wide. Large grains
+    0.6 of the distance tests of a 3 x 3 stencil of cells 2 R_max + skin wide. Large grains
     (radius above ``rsplit``) scan the whole square within R_i + R_max + skin and take
     their pairs with small grains and with later large ones. Needs a box at least
     2 (2 R_max + skin) + 3 cells wide when periodic (the caller checks:
@@ -406,11 +408,55 @@ def _global_order(C, ids, n_own, n_tot, prm, pa, pb):
 
 
 def global_positions(C, ids, n_tot, prm):
-    """Each grain's place in the global (cell row, id) order."""
+    """Each grain's place in the global (cell row, id) order: a counting sort by cell
+    where this rank's cells span a range of a few times its grains (one or two strips),
+    numpy's sort of the keys otherwise."""
     key = order_keys(C, ids, n_tot, prm)
     pos = np.empty(n_tot, np.int64)
-    pos[np.argsort(key, kind="stable")] = np.arange(n_tot)
+    if not _positions_by_cell(key, pos):
+        pos[np.argsort(key, kind="stable")] = np.arange(n_tot)
     return pos
+
+
+@njit(cache=True)
+def _positions_by_cell(key, pos):
+    """pos[i] = rank of key[i] among the keys (cell * KEY_SHIFT + id, all distinct), by
+    counting the keys into their cells and sorting each cell's few by key; False (pos
+    untouched) when the cells span more than 4 n + 4096."""
+    n = key.size
+    if n == 0:
+        return True
+    zmin = key[0] // KEY_SHIFT
+    zmax = zmin
+    for i in range(n):
+        z = key[i] // KEY_SHIFT
+        zmin = min(zmin, z)
+        zmax = max(zmax, z)
+    nz = zmax - zmin + 1
+    if nz > 4 * n + 4096:
+        return False
+    off = np.zeros(nz + 1, np.int64)
+    for i in range(n):
+        off[key[i] // KEY_SHIFT - zmin + 1] += 1
+    for c in range(nz):
+        off[c + 1] += off[c]
+    fill = off[:-1].copy()
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        c = key[i] // KEY_SHIFT - zmin
+        order[fill[c]] = i
+        fill[c] += 1
+    for c in range(nz):
+        for e in range(off[c] + 1, off[c + 1]):
+            v = order[e]
+            f = e - 1
+            while f >= off[c] and key[order[f]] > key[v]:
+                order[f + 1] = order[f]
+                f -= 1
+            order[f + 1] = v
+    for o in range(n):
+        pos[order[o]] = o
+    return True
 
 
 @njit(cache=True)
