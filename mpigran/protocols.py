@@ -133,8 +133,9 @@ class StepStrain(Relax):
     - W: the period of the layer's slowest mode, the fundamental shear mode between held
       walls, T1 = 2 h sqrt(rho / G), rho = sum m / (l h); G is the running estimate
       |sigma - sigma0| / eps after the step and the confining stress N before it (G is
-      not known yet; N < G in every packing measured, G/N = 1.8-20, so the window is
-      longer than T1 and the tolerance tighter than G's: conservative). W is at least
+      not known yet; N < G in all but one jammed packing measured, G/N = 0.57-225, so
+      the window is longer than T1 and the tolerance tighter than G's: conservative;
+      docs/ACCURACY.md). W is at least
       ``WINDOW_TCOL`` collision times and at most max_steps / ``WINDOW_CAP`` steps, so that
       a packing with G -> 0 does not wait forever, and at least one output interval (two
       readings); ``drift_window`` (time, > 0) sets W.
