@@ -22,9 +22,9 @@ import os
 import platform
 import subprocess
 import tomllib
-from functools import cached_property
-
 import numpy as np
+
+from .io.runfile import ResultsRun
 
 # Bump a stage's number whenever its rule changes (what it does, when it ends, what it
 # reports): every ledger point made under the old rule is then rerun by the drivers.
@@ -203,7 +203,7 @@ def matches(path, scene_text: str) -> bool:
             and rec.get("protocol") == protocol(scene_text))
 
 
-class LedgerRun:
+class LedgerRun(ResultsRun):
     """A ledger point seen as a run (what ``mpigran report`` needs of ``io.Run``):
     its scene and results; no series, snapshots or final state."""
 
@@ -220,22 +220,10 @@ class LedgerRun:
                       "scene": self.rec["scene"], "ranks": self.rec.get("ranks", 1)}
         self.results = self.rec["results"]
         self.series = {}
-        self.snapshots = []
 
     @property
     def scene_text(self) -> str:
         return self.rec["scene"]
-
-    @cached_property
-    def final(self) -> dict:
-        return {}
-
-    @cached_property
-    def walls(self) -> dict:
-        return {}
-
-    def snapshot(self, step):
-        raise KeyError(f"{self.path}: a ledger point keeps no snapshots")
 
     def __repr__(self):
         return f"LedgerRun({self.path!r}, {len(self.results)} results)"

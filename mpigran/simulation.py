@@ -18,7 +18,7 @@ from . import __version__
 from .domain import world as _world, StripDomain
 from .engine import Engine, SimulationError, collision_time, history_rows
 from .io import InputError, RunFile, write_checkpoint, read_checkpoint, read_checkpoint_attrs
-from .io.live import SERIES, LiveSeries, write_status
+from .io.live import SERIES, LiveSeries, duration, write_status
 from .rows import redistribute, stream
 from .kernels import layout as K
 from .measure import series_row, grain_area
@@ -64,16 +64,6 @@ class Progress:
     def close(self):
         if self.enabled:
             sys.stderr.write("\n")
-
-
-def _fmt_time(seconds):
-    if not np.isfinite(seconds):
-        return "?"
-    if seconds < 120:
-        return f"{seconds:.0f} s"
-    if seconds < 7200:
-        return f"{seconds / 60:.1f} min"
-    return f"{seconds / 3600:.1f} h"
 
 
 def _plain(value):
@@ -595,7 +585,7 @@ class Simulation:
                     f"{'at most ' if criterion else ''}{total:,}, {pct:.1f}%) "
                     f"{self._rate:,.0f} steps/s, "
                     f"{self._rate * self.n_grains / 1e6:.2f} M grain-steps/s, ETA "
-                    f"{'<= ' if criterion else ''}{_fmt_time(eta)}")
+                    f"{'<= ' if criterion else ''}{duration(eta)}")
             if last is not None:
                 line += (f", nu={last['nu']:.4f} Z={last['Z']:.3f} N={last['N']:.3g} "
                          f"ke={last['kinetic_energy'] / max(self.n_grains, 1):.2e}/grain")

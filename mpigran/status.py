@@ -7,17 +7,12 @@ import os
 import time
 
 from .io import InputError, open_run
-from .io.live import read_status, verdict, stale_after
+from .io.live import duration, read_status, verdict, stale_after
 
 EXIT = {"running": 0, "finished": 0, "stopped": 3, "failed": 4, "dead": 5}
 
 
-def _age(seconds):
-    if seconds < 120:
-        return f"{seconds:.0f} s"
-    if seconds < 7200:
-        return f"{seconds / 60:.1f} min"
-    return f"{seconds / 3600:.1f} h"
+_age = duration
 
 
 def _fmt(v):

@@ -47,6 +47,17 @@ __all__ = ["STATUS", "SERIES", "LiveSeries", "read_live_series", "write_status",
            "read_status", "verdict"]
 
 
+def duration(seconds):
+    """A short human duration: "42 s", "3.5 min", "2.1 h" ("?" when unknown)."""
+    if seconds is None or not np.isfinite(seconds):
+        return "?"
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
 def _check_words(words, first_row):
     """The check word of each record (rows of uint64 words)."""
     rows = np.arange(first_row, first_row + words.shape[0], dtype=np.uint64)

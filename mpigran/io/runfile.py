@@ -277,7 +277,25 @@ class Run:
                 f"{len(self.results)} results)")
 
 
-class LiveRun(Run):
+class ResultsRun(Run):
+    """A run seen through its results alone (a live run, a ledger point): no /final,
+    /walls or snapshots to read."""
+
+    snapshots = []
+
+    @cached_property
+    def final(self) -> dict:
+        return {}
+
+    @cached_property
+    def walls(self) -> dict:
+        return {}
+
+    def snapshot(self, step):
+        raise KeyError(f"{self.path}: no snapshots here ({type(self).__name__})")
+
+
+class LiveRun(ResultsRun):
     """A run still running (or one that died running): the series from series.live up
     to its last complete row, the results of the stages done so far and the progress
     from status.json; run.h5 itself is not touched (its writer holds it). Snapshots and
@@ -298,19 +316,10 @@ class LiveRun(Run):
         self.series = got[0] if got is not None else {}
         self.results = {k: dict(v) for k, v in sorted(status.get("results", {}).items(),
                                                          key=lambda kv: _result_order(kv[0]))}
-        self.snapshots = []
 
     @property
     def state(self) -> str:
         return verdict(self.status)
-
-    @cached_property
-    def final(self) -> dict:
-        return {}
-
-    @cached_property
-    def walls(self) -> dict:
-        return {}
 
     def __repr__(self):
         return f"Live{super().__repr__()[:-1]}, {self.state})"

@@ -14,6 +14,13 @@ from mpigran.io import open_run  # noqa: E402
 from mpigran.simulation import Simulation  # noqa: E402
 
 
+def _differences(a, b):
+    """What differs between two opened runs: /final and /series bitwise (NaN = NaN)."""
+    bad = [f"final.{k}" for k in a.final if not np.array_equal(a.final[k], b.final[k])]
+    return bad + [f"series.{k}" for k in a.series
+                  if not np.array_equal(a.series[k], b.series[k], equal_nan=True)]
+
+
 def _run(scene, out, w):
     sim = Simulation(scene, out, world=w, progress=False)
     sim.run()
@@ -36,9 +43,7 @@ def test_two_ranks_equal_one(tmp_path_factory, shear):
         _run(scene, os.path.join(base, "ser"), self_world())
         a = open_run(os.path.join(base, "ser"))
         b = open_run(os.path.join(base, "par"))
-        bad = [f"final.{k}" for k in a.final if not np.array_equal(a.final[k], b.final[k])]
-        bad += [f"series.{k}" for k in a.series
-                if not np.array_equal(a.series[k], b.series[k], equal_nan=True)]
+        bad = _differences(a, b)
         if b.attrs["ranks"] != 2:
             bad.append("ranks attribute")
         problem = ", ".join(bad) or None
@@ -65,9 +70,7 @@ type = "step_strain"
         _run(scene, os.path.join(base, "ser"), self_world())
         a = open_run(os.path.join(base, "ser"))
         b = open_run(os.path.join(base, "par"))
-        bad = [f"final.{k}" for k in a.final if not np.array_equal(a.final[k], b.final[k])]
-        bad += [f"series.{k}" for k in a.series
-                if not np.array_equal(a.series[k], b.series[k], equal_nan=True)]
+        bad = _differences(a, b)
         bad += [f"results.{n}.{k}" for n in a.results for k in a.results[n]
                 if not (a.results[n][k] == b.results[n].get(k) or
                         a.results[n][k] != a.results[n][k])]
