@@ -327,8 +327,10 @@ class StepStrain(Relax):
                         f"range {prog[f'drift_{ph}']:.3g} over {prog[f'window_{ph}']} steps, "
                         f"tolerance {prog[f'tolerance_{ph}']:.3g})")
         if not precise:
+            hint = ("the drift test is off (drift_tolerance = 0)" if self.spec.drift_tolerance == 0
+                    else "lower drift_tolerance or raise max_steps")
             sim.log(f"{tag}: G = {G:.6g} +- {g_err:.3g} (G_err above {self.G_REL:.0%} of |G|: "
-                    f"the wall stress still drifts; lower drift_tolerance or raise max_steps)")
+                    f"the wall stress still drifts; {hint})")
         out["converged"] = bool(converged)
         return out
 
