@@ -97,6 +97,17 @@ def _plain(v):
     return v
 
 
+def _jsonable(v):
+    """Nested dicts/lists of plain values (numpy scalars, NaN as text, int keys kept)."""
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if hasattr(v, "item"):
+        v = v.item()
+    return _plain(v)
+
+
 def _unplain(v):
     if v in ("nan", "inf", "-inf"):
         return float(v)
@@ -147,6 +158,11 @@ def record(run_dir, study: str | None = None) -> dict:
         rec["velocity"] = st.get("velocity")
         rec["shear_rate"] = st.get("shear_rate")
         rec["normal_stress"] = st.get("normal_stress")
+        if any(k.endswith(st["type"]) for k in run.results):
+            # the analysis that needs the series and snapshots (eta, gas and chains),
+            # kept so that the report needs only the ledger on another machine
+            from .analysis.critical import run_measures
+            rec["measures"] = _jsonable(run_measures(str(run_dir), st["type"]))
     else:
         rec["nu"] = scene.get("box", {}).get("solid_fraction")
     steps = int(run.series["step"][-1]) if len(run.series.get("step", [])) else \
@@ -193,6 +209,14 @@ def read_point(path) -> dict | None:
         return None
     rec["results"] = {k: {a: _unplain(v) for a, v in res.items()}
                       for k, res in rec.get("results", {}).items()}
+    m = rec.get("measures")
+    if m:
+        rec["measures"] = {k: _unplain(v) for k, v in m.items()}
+        c = m.get("chains") or {}
+        if "island_size_distribution" in c:
+            c["island_size_distribution"] = {int(k): int(n) for k, n in
+                                             c["island_size_distribution"].items()}
+        c.update({k: _unplain(v) for k, v in c.items() if k != "island_size_distribution"})
     return rec
 
 

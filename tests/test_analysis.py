@@ -199,8 +199,8 @@ def test_shear_sweeps_through_report(tmp_path):
         assert (out / name).stat().st_size > 10_000, name
 
     # the same CFBC runs as results-ledger points (no arrays): I and kappa the same,
-    # from the compaction's nu l h instead of the radii; no series, so no eta and no
-    # gas measures
+    # from the compaction's nu l h instead of the radii; eta, the drift and the gas
+    # measures as their run directories gave them when recorded
     from mpigran import ledger
     led = tmp_path / "ledger"
     led.mkdir()
@@ -214,7 +214,9 @@ def test_shear_sweeps_through_report(tmp_path):
     for n_app, r in rows2.items():
         assert r["I"] == pytest.approx(rows[n_app]["I"], rel=1e-9)
         assert r["kappa"] == rows[n_app]["kappa"]
-        assert r["eta"] is None and r["gas_fraction"] is None and r["steady"] is None
+        for k in ("eta", "eta_err", "steady", "gas_fraction", "islands_mean",
+                  "spanning_fraction", "snapshots", "island_size_distribution"):
+            assert r[k] == rows[n_app][k], k
 
 
 def test_fit_inertial_recovers_nu_cs_and_bootstraps_seeds():

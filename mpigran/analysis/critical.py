@@ -111,10 +111,20 @@ def shear_measures(runs, kind, chains=True):
         row["kappa"] = stiffness_number(kn, n_load)
         row["mu_eff"] = (t["sigma_mean"] / t["N_mean"] if t["N_mean"] > 0
                          else float("nan"))
+        row["chains"], row["_snaps"], row["_snap_strain"] = {}, [], np.zeros(0)
+        stored = (getattr(info.run, "rec", None) or {}).get("measures")
+        if stored and not info.series:
+            # a results-ledger point: what its run directory gave when it was recorded
+            row.update({k: stored.get(k) for k in ("eta", "eta_err", "eta_note")})
+            for k in ("nu_drift", "steady"):
+                if stored.get(k) is not None:
+                    row[k] = stored[k]
+            row["chains"] = stored.get("chains") or {}
+            rows.append(row)
+            continue
         e, why = eta_over_shear_band(info, kind, row["gamma_dot"])
         row["eta"], row["eta_err"] = e if e else (None, None)
         row["eta_note"] = why
-        row["chains"], row["_snaps"], row["_snap_strain"] = {}, [], np.zeros(0)
         if chains and info.scene.get("output", {}).get("contacts") and n_load > 0:
             row["_snaps"] = _run_snapshots(info, kind, n_load, d)
             row["chains"] = run_means([c for _, _, c in row["_snaps"]])
@@ -122,6 +132,20 @@ def shear_measures(runs, kind, chains=True):
                                             for _, k, _ in row["_snaps"]])
         rows.append(row)
     return rows
+
+
+def run_measures(run_dir, kind):
+    """What a results-ledger point keeps of a shear run's analysis, which needs the run
+    directory's series and snapshots (``shear_measures`` of that run alone): the
+    spectral slope, the drift of nu and the gas and chain means."""
+    from .loading import load_runs
+    rows = shear_measures(load_runs([run_dir]), kind)
+    if not rows:
+        return None
+    r = rows[0]
+    out = {k: r.get(k) for k in ("eta", "eta_err", "eta_note", "nu_drift", "steady")}
+    out["chains"] = r.get("chains") or {}
+    return out
 
 
 def _run_snapshots(info, kind, n_load, d):
