@@ -239,17 +239,26 @@ def _static_md(rows, fits):
     for mu, size in sorted({(r["mu"], r["size"]) for r in rows}):
         sel = [r for r in rows if r["mu"] == mu and r["size"] == size]
         nu = np.array([r["nu"] for r in sel])
-        col = {k: _group_mean(nu, [r[k] for r in sel]) for k in
+        col = {k: _group_mean(nu, [r.get(k, np.nan) for r in sel]) for k in
                ("Z", "Z_nr", "Z_step", "N", "G", "converged")}
+        gerr = {}
+        for r in sel:
+            key = round(r["nu"], 6)
+            g = r.get("G_err_rel", np.nan)
+            if np.isfinite(g):
+                gerr[key] = max(gerr.get(key, 0.0), g)
         u, _, _, c = col["Z"]
         for k in range(u.size):
             m = {key: (v[1][k], v[2][k]) for key, v in col.items()}
             tab.append([_f(mu, 2), size, _f(u[k], 3), int(c[k]), _pm(*m["Z"], 2),
                         _f(m["Z_nr"][0], 2), _pm(*m["Z_step"], 2), _pm(*m["N"]),
                         _pm(*m["G"]),
+                        _f(gerr[round(u[k], 6)], 4) if round(u[k], 6) in gerr else "–",
                         f"{int(round(m['converged'][0] * c[k]))}/{int(c[k])}"])
     md.append(_md_table(["mu", "size", "nu", "seeds", "Z", "Z_nr", "Z after step", "N",
-                         "G", "converged"], tab))
+                         "G", "max G_err/G", "converged"], tab))
+    md += ["", "G_err: the bound the wall stress's last drifts put on G (SPEC §8); a step "
+           "strain with G_err above 1% of |G| is not converged."]
     md.append("")
     md.append("### Fits")
     md.append("")

@@ -38,6 +38,10 @@ def static_table(runs):
             "Z": float(src.get("Z", np.nan)), "Z_nr": float(src.get("Z_nr", np.nan)),
             "N": float(np.nanmean([n_top, n_bot])),
             "G": float(ss.get("G", np.nan)) if ss else np.nan,
+            # the bound the stress drifts put on G (SPEC §8), relative to |G|
+            "G_err_rel": (abs(float(ss["G_err"]) / float(ss["G"]))
+                          if ss and "G_err" in ss and ss.get("G") and
+                          np.isfinite(ss["G_err"]) else np.nan),
             "Z_step": float(ss.get("Z", np.nan)) if ss else np.nan,
             "converged": bool(src.get("converged", True)) and
                          bool(ss.get("converged", True) if ss else True),
