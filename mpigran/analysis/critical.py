@@ -423,6 +423,7 @@ def fig_gas_measures(cf_rows, cv_rows, out_dir, notes):
             ax.set_ylabel(lab)
             ax.set_title(f"CFBC: {lab} (run means over snapshots)", fontsize=9)
             ax.grid(alpha=0.3)
+        axes[r][1].set_yscale("log")        # from single rattlers to the whole layer
         axes[r][2].set_ylim(-0.05, 1.05)
         axes[r][2].legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16),
                           ncol=2, frameon=False)
