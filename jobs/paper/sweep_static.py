@@ -39,11 +39,17 @@ REDUCED = {
 }
 
 
+def nu_label(nu):
+    """The solid fraction in a point's name: three decimals as always, four where the
+    larger sizes' steps of 0.0025 need them (0.8125 and 0.812 must not share a name)."""
+    return f"{nu:.3f}" if abs(round(nu, 3) - nu) < 1e-12 else f"{nu:.4f}"
+
+
 def point(nu, mu, n_side, seed, ke_threshold=None):
     """One static point; ``ke_threshold`` (None: the scene's) ends both relaxations."""
     ke = [] if ke_threshold is None else [f"stages.1.ke_threshold={ke_threshold}",
                                           f"stages.2.ke_threshold={ke_threshold}"]
-    return Point(name=f"n{n_side}_mu{fmt(mu)}_nu{nu:.3f}_s{seed}", scene=SCENE,
+    return Point(name=f"n{n_side}_mu{fmt(mu)}_nu{nu_label(nu)}_s{seed}", scene=SCENE,
                  overrides=[f"grains.n_side={n_side}", f"grains.seed={seed}",
                             f"contact.mu={mu}", f"box.solid_fraction={nu}", *ke],
                  done="step_strain")
