@@ -12,7 +12,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from sweeplib import Point, common_args, fmt, main_common, run_points  # noqa: E402,F401
+from sweeplib import Point, common_args, fmt, main_common, nu_label, run_points  # noqa: E402,F401
 
 SCENE = "cvbc_24x24.toml"
 NU = (0.78, 0.805, 0.84)
@@ -40,7 +40,7 @@ def points(spec):
                   "output.contacts=true", f"output.snapshot_every={spec['snapshot_every']}"]
             if nu < NU_GAS:
                 ov.append(f"stages.1.ke_threshold={KE_GAS}")
-            out.append(Point(name=f"cvbc_nu{nu:.3f}_v{fmt(v)}_s{seed}", scene=SCENE,
+            out.append(Point(name=f"cvbc_nu{nu_label(nu)}_v{fmt(v)}_s{seed}", scene=SCENE,
                              overrides=ov, done="shear_cvbc"))
     return out
 

@@ -19,7 +19,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from sweeplib import Point, common_args, fmt, main_common, run_points  # noqa: E402,F401
+from sweeplib import Point, common_args, fmt, main_common, nu_label, run_points  # noqa: E402,F401
 
 SCENE = "static_12x12.toml"
 
@@ -37,12 +37,6 @@ REDUCED = {
     "n_side": (12,),
     "seeds": (1, 2),
 }
-
-
-def nu_label(nu):
-    """The solid fraction in a point's name: three decimals as always, four where the
-    larger sizes' steps of 0.0025 need them (0.8125 and 0.812 must not share a name)."""
-    return f"{nu:.3f}" if abs(round(nu, 3) - nu) < 1e-12 else f"{nu:.4f}"
 
 
 def point(nu, mu, n_side, seed, ke_threshold=None):

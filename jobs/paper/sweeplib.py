@@ -704,6 +704,12 @@ def main_common(args, points):
     return 1 if failed else 0
 
 
+def nu_label(nu):
+    """A solid fraction in a point's name: three decimals as always, four where the steps
+    of 0.0025 need them (0.8125 and 0.812 must not share a name)."""
+    return f"{nu:.3f}" if abs(round(nu, 3) - nu) < 1e-12 else f"{nu:.4f}"
+
+
 def fmt(x):
     """A short, filename-safe rendering of a number (0.805 -> 0.805, 1e-05 -> 1e-05)."""
     return f"{x:g}"
