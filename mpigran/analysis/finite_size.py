@@ -27,14 +27,23 @@ def side(row):
     return int(round(math.sqrt(row["count"])))
 
 
+def _z(r):
+    """The coordination a jump is read from: after the step strain's relaxation where
+    the point has one (a relaxation ended by the KE test can leave contacts of vanishing
+    overlap in a loose packing, which the step's small kick opens: Z_step is 0 there,
+    and rises with the rigid network), else at the end of relax."""
+    z = r.get("Z_step", float("nan"))
+    return z if np.isfinite(z) else r["Z"]
+
+
 def seed_jumps(rows):
     """{seed: (nu_below, nu_above)}: for each seed, the largest sampled nu with Z <
     Z_RIGID below the smallest with Z >= Z_RIGID (nan where the seed has no sample on one
-    side)."""
+    side); Z after the step strain where there is one (``_z``)."""
     out = {}
     for seed in sorted({r["seed"] for r in rows}):
-        pts = sorted((r["nu"], r["Z"]) for r in rows if r["seed"] == seed
-                     and np.isfinite(r["Z"]))
+        pts = sorted((r["nu"], _z(r)) for r in rows if r["seed"] == seed
+                     and np.isfinite(_z(r)))
         rigid = [nu for nu, z in pts if z >= Z_RIGID]
         above = min(rigid) if rigid else float("nan")
         loose = [nu for nu, z in pts if z < Z_RIGID and (not rigid or nu < above)]
@@ -55,11 +64,12 @@ def size_entry(rows, fit_entry=None):
          "seed_jump_sem": (float(mids.std(ddof=1) / math.sqrt(mids.size))
                            if mids.size >= 2 else float("nan"))}
     fe = fit_entry or {}
-    jp = fe.get("jump")
+    step = fe.get("alt", {}).get("Z_step", {})
+    jp = step.get("jump", fe.get("jump") if not step else None)
     if jp is None:
         try:
             nu = np.array([r["nu"] for r in rows], float)
-            Z = np.array([r["Z"] for r in rows], float)
+            Z = np.array([_z(r) for r in rows], float)
             jp = fit_jump(nu, Z)
         except ValueError:
             jp = None
@@ -67,7 +77,7 @@ def size_entry(rows, fit_entry=None):
         e["jump"] = {"nu_c": float(jp.nu_c), "bracket": [float(b) for b in jp.bracket],
                      "Z_c": float(jp.Z_c), "alpha": float(jp.alpha),
                      "nu_c_boot": float((jp.boot or {}).get("nu_c", float("nan")))}
-    pw = fe.get("power")
+    pw = step.get("power", fe.get("power") if not step else None)
     if pw is not None:
         e["power"] = {"nu_c": float(pw.nu_c), "nu_c_err": float(pw.nu_c_err),
                       "alpha": float(pw.alpha),
@@ -235,7 +245,9 @@ def finite_size_md(fs, bands):
     def f(x, nd=4):
         return "–" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
     md = ["## Finite size: nu_c(L)", "",
-          "Per size L (grains per side): the jump form's nu_c and its bracket (all seeds "
+          "Per size L (grains per side), read from Z after the step strain (Z_step: a "
+          "relaxation ended by the KE test leaves vanishing contacts in loose packings, "
+          "which the step opens): the jump form's nu_c and its bracket (all seeds "
           "pooled), the paper's power law nu_c, the mean ± sem of the seeds' own jumps "
           f"(largest nu with Z < {Z_RIGID:g} to the smallest with Z >= {Z_RIGID:g}) and "
           "their spread (the transition's width at that size); the wall bands (two "
