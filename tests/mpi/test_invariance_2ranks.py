@@ -21,6 +21,16 @@ def _differences(a, b):
                   if not np.array_equal(a.series[k], b.series[k], equal_nan=True)]
 
 
+def _both(scene, base, w):
+    """Run ``scene`` on the two ranks into base/par and, on rank 0, alone into base/ser;
+    (serial, parallel) opened runs on rank 0, (None, None) on the other."""
+    _run(scene, os.path.join(base, "par"), w)
+    if not w.root:
+        return None, None
+    _run(scene, os.path.join(base, "ser"), self_world())
+    return open_run(os.path.join(base, "ser")), open_run(os.path.join(base, "par"))
+
+
 def _run(scene, out, w):
     sim = Simulation(scene, out, world=w, progress=False)
     sim.run()
@@ -64,12 +74,9 @@ type = "relax"
 [[stages]]
 type = "step_strain"
 """)
-    _run(scene, os.path.join(base, "par"), w)
+    a, b = _both(scene, base, w)
     problem = None
     if w.root:
-        _run(scene, os.path.join(base, "ser"), self_world())
-        a = open_run(os.path.join(base, "ser"))
-        b = open_run(os.path.join(base, "par"))
         bad = _differences(a, b)
         bad += [f"results.{n}.{k}" for n in a.results for k in a.results[n]
                 if not (a.results[n][k] == b.results[n].get(k) or
@@ -91,12 +98,9 @@ def test_contact_snapshots_equal_one_ranks(tmp_path_factory):
     base = w.bcast(str(tmp_path_factory.mktemp("snapinv")) if w.root else None)
     scene = sheared_layer("shear_cvbc").with_overrides(["output.snapshot_every=400",
                                                         "output.contacts=true"])
-    _run(scene, os.path.join(base, "par"), w)
+    a, b = _both(scene, base, w)
     problem = None
     if w.root:
-        _run(scene, os.path.join(base, "ser"), self_world())
-        a = open_run(os.path.join(base, "ser"))
-        b = open_run(os.path.join(base, "par"))
         bad = [] if a.snapshots == b.snapshots and a.snapshots else ["the snapshot list"]
         for step in a.snapshots:
             x, y = a.snapshot(step), b.snapshot(step)
