@@ -23,8 +23,9 @@ One module a concern:
 - ``shear``    Fig. 1, 3, 4;
 - ``rheology`` inertial and stiffness numbers, the fit of nu = nu_cs - a I^b;
 - ``chains``   load-bearing contacts, chain and gas grains, gas islands, spanning;
-- ``critical`` per-run I, kappa, mu_eff, eta and gas/chain means; nu(I), the gas and
-  chain figures (SPEC §8);
+- ``critical`` per-run I, kappa, mu_eff, eta and gas/chain means, the fit of nu(I)
+  (SPEC §8);
+- ``critical_figures`` their figures: nu(I), gas and chains, the gas islands;
 - ``report``   ``report()``, summary.md and summary.json.
 
 Everything a figure needs is computed by small functions (``load_runs``,

@@ -8,8 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .critical import (ETA_BAND, fig_gas_measures, fig_inertial, fig_islands, fit_summary,
-                       inertial_fits, lasting_note, shear_measures, summary_rows)
+from .critical import (ETA_BAND, fit_summary, inertial_fits, lasting_note, shear_measures,
+                       summary_rows)
+from .critical_figures import fig_gas_measures, fig_inertial, fig_islands
 from .finite_size import fig_finite_size, finite_size, finite_size_md, wall_bands
 from .loading import PAPER, load_runs
 from .rheology import I_MAX, KAPPA_MIN
