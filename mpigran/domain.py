@@ -14,7 +14,8 @@ from mpi4py import MPI
 
 from .kernels.exact import exact_sum, exact_partials, fix_merge_ranks, FIX_LEN
 from .kernels import layout as K
-from .kernels.integrate import open_step, close_step, walls_open, walls_close
+from .kernels.integrate import (open_step, close_step, walls_open, walls_close,
+                                rebuild_needed, N_EXT)
 from .kernels.loop import local_forces
 from .kernels.neighbors import (id_set, keys_touching, pack_rows, unpack_rows, histories_to,
                                 fill_holes)
@@ -164,11 +165,12 @@ class StripDomain:
                        "steps": 0}
         self.comm = world.comm
         self._wall_buf = np.zeros((self.P, 4, FIX_LEN), np.int64)
-        # the step's one collective: wall accumulators and the displacement check
-        self._step_send = np.zeros((5, FIX_LEN), np.int64)
-        self._step_recv = np.zeros((self.P, 5, FIX_LEN), np.int64)
-        self._dmax = np.zeros(1)
-        self._dmax_all = np.zeros(1)
+        # the step's one collective: wall accumulators and the displacement extremes
+        self._nrow_ext = -(-N_EXT // FIX_LEN)
+        self._step_send = np.zeros((4 + self._nrow_ext, FIX_LEN), np.int64)
+        self._step_recv = np.zeros((self.P, 4 + self._nrow_ext, FIX_LEN), np.int64)
+        self._ext = np.zeros(N_EXT)
+        self._ext_all = np.zeros(N_EXT)
 
     # ---- layout ----------------------------------------------------------------------
     def owner(self, x):
@@ -318,10 +320,10 @@ class StripDomain:
     def advance(self, e, nsteps):
         """The single-rank compiled loop, step by step, with the exchanges between.
         One collective per step: the grains' closing half kick and next drift need no
-        wall force, so they run before the wall-force reduction, and each rank's largest
-        displacement since the last build (the rebuild decision of the next step) rides
-        with its wall accumulators in the same Allgather (a non-negative float's bits
-        order as an integer's). ``self.timers`` accumulates seconds spent in compute
+        wall force, so they run before the wall-force reduction, and each rank's
+        extremes of the displacements since the last build (the rebuild decision of the
+        next step, ``rebuild_needed``) ride as float bits with its wall accumulators in
+        the same Allgather. ``self.timers`` accumulates seconds spent in compute
         kernels, the halo refresh, rebuilds (migration, ghosts, lists) and global
         reductions (waiting for the other ranks included); what the loop costs beyond
         them is Python overhead."""
@@ -331,19 +333,23 @@ class StripDomain:
             return
         tm = self.timers
         clock = time.perf_counter
+        skin = e.prm[K.P_SKIN]
+        cap = 0.5 * e.prm[K.P_CELL]
         t0 = clock()
-        d = open_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional)
-        dw = walls_open(w.state, e.prm)
+        ext = self._ext
+        open_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional, ext)
+        walls_open(w.state, e.prm)
         t1 = clock()
-        self._dmax[0] = d
-        self.comm.Allreduce(self._dmax, self._dmax_all, op=MPI.MAX)
-        need = self._dmax_all[0] > e._lim2 or dw > e._lim2
+        self.comm.Allreduce(ext, self._ext_all, op=MPI.MAX)
+        need = rebuild_needed(self._ext_all, w.state, skin, cap)
         t2 = clock()
         tm["compute"] += t1 - t0
         tm["reduce"] += t2 - t1
         send = self._step_send
         recv = self._step_recv
         nacc = e.accs.shape[0]
+        # the extremes ride as float bits in the rows after the accumulators
+        ext_send = send[nacc:].reshape(-1)[:N_EXT].view(np.float64)
         for k in range(nsteps):
             t1 = clock()
             if need:
@@ -362,19 +368,20 @@ class StripDomain:
                          e.audit_rows, clear_from)
             e.step += 1
             last = k == nsteps - 1
-            d = close_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional, not last, True,
-                           e.audit_rows)
+            close_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional, not last, True,
+                       e.audit_rows, ext)
             send[:nacc] = e.accs
-            send[nacc, 0] = np.float64(d).view(np.int64)
+            if not last:
+                ext_send[:] = ext
             t3 = clock()
             self.comm.Allgather(send, recv)
             fix_merge_ranks(recv[:, :nacc], w.state, K.WFX, K.WFY)
-            dmax = recv[:, nacc, 0].view(np.float64).max()
             t4 = clock()
             walls_close(w.state, e.prm)
             if not last:
-                dw = walls_open(w.state, e.prm)
-            need = dmax > e._lim2 or dw > e._lim2
+                walls_open(w.state, e.prm)
+                allx = recv[:, nacc:].reshape(self.P, -1)[:, :N_EXT].view(np.float64)
+                need = rebuild_needed(allx.max(axis=0), w.state, skin, cap)
             t5 = clock()
             tm["compute"] += (t3 - t2) + (t5 - t4)
             tm["reduce"] += t4 - t3

@@ -109,7 +109,6 @@ class Engine:
         self.step = 0
         self.rebuilds = 0
         self.rebuild_seconds = 0.0      # one rank: wall-clock time in rebuilds (bench)
-        self._lim2 = (0.5 * skin) ** 2
         empty = np.zeros(0, np.int64)
         self.pa = self.pb = self.wi = self.wk = empty
         self.S = np.zeros(0)
@@ -245,7 +244,8 @@ class Engine:
         if lost:
             raise SimulationError(
                 f"step {self.step}: {lost} contact histories lost at a "
-                "neighbour-list rebuild (a grain moved farther than skin/2)"
+                "neighbour-list rebuild (two grains' displacements since the last build "
+                "differed by more than the skin)"
                 + self._speed_note())
         self.rebuilds += 1
 
@@ -322,7 +322,7 @@ class Engine:
             done, status = _advance(g.G, self.F, g.C, g.n_own, self.pa, self.pb, self.S,
                                     self.wi, self.wk, self.WS, w.gx, w.side, w.state,
                                     self.prm, self.frictional, self.accs, remaining, phase,
-                                    self._lim2, self.audit_rows)
+                                    self.audit_rows)
             remaining -= done
             self.step += done
             if status == REBUILD:

@@ -735,16 +735,38 @@ def engine_contacts(e):
     return pairs, wall
 
 
-def test_neighbour_lists_never_miss_a_contact():
+def displacement_since_build(e):
+    """Largest displacement of a grain since the last build (minimum image)."""
+    g = e.grains
+    n = g.n_own
+    dx = g.G[:n, K.X] - g.C[:n, K.XREF]
+    dx -= e.L * np.rint(dx / e.L)
+    dy = g.G[:n, K.Y] - g.C[:n, K.YREF]
+    return float(np.sqrt(np.max(dx * dx + dy * dy)))
+
+
+@pytest.mark.parametrize("drift", [0.0, 0.3])
+def test_neighbour_lists_never_miss_a_contact(drift):
+    """Every overlapping pair and grain-wall contact is in the lists at every step. With
+    ``drift`` the whole layer also slides in x relative to both walls (six times the top
+    wall's speed): grains then move far more than skin/2 between builds (the rebuild
+    test bounds the difference of two displacements, not each, see
+    ``integrate.rebuild_needed``), while the wall contacts must still force rebuilds in
+    time."""
     e, L = sheared_packing()
+    if drift:
+        g = e.grains
+        g.G[:g.n_own, K.VX] += drift
     rw = e.walls.radius
     seam_contacts = 0
     wall_sides = set()
     crossings = 0
+    beyond_half_skin = 0
     x_prev = by_id(e)[0][:, K.X]
     nsteps = 2000
     for s in range(nsteps):
         e.advance(1)
+        beyond_half_skin += displacement_since_build(e) > 0.5 * e.skin
         G, _ = by_id(e)
         x = G[:, K.X]
         assert np.all((x >= 0) & (x < L))          # wrapped on the step they leave
@@ -770,6 +792,10 @@ def test_neighbour_lists_never_miss_a_contact():
     assert crossings > 5
     assert wall_sides == {0, 1}
     assert e.walls.state[1, K.WOFF] == pytest.approx(0.05 * e.dt * nsteps, rel=1e-9)
+    if drift:
+        # the block's common motion is not charged to the skin: many steps past the
+        # per-grain test of LAMMPS without a rebuild, and never a missed contact
+        assert beyond_half_skin > 100
 
 
 # ---------------------------------------------------------------------------------------
@@ -780,8 +806,10 @@ def test_seam_pair_keeps_shear_history_through_rebuilds():
     L = 8: grain 0 at x = 0.2 and grain 9 at x = L - 0.6 touch across the seam. The ring
     drifts at vx = -0.1 (grain 0 crosses the seam, so the pair straddles it first and then
     not), grains 0-4 move up and 5-9 down (the seam pair shears by translation) and all
-    spin (shear by rotation). e.rebuild() is called every 13 steps on top of the automatic
-    rebuilds (one every ~10 steps at this speed and skin 0.2). The run is short (the compressed ring slowly buckles).
+    spin (shear by rotation). e.rebuild() is called every 29 steps on top of the automatic
+    rebuilds: the ring drifts as a block, so those come from the cap on any grain's
+    displacement (half a cutoff, 0.6: about every 14 steps at this speed). The run is
+    short (the compressed ring slowly buckles).
 
     Expected s: the SPEC §1 update s += v_t dt at every force evaluation, with the
     half-step velocities and spins the engine kicks with (v + dt/2 F/m from the stored
@@ -843,12 +871,12 @@ def test_seam_pair_keeps_shear_history_through_rebuilds():
         assert KS * abs(s_eng) < 0.5 * MU * fn        # well inside the cap: no truncation
         assert s_eng == pytest.approx(s_model, rel=1e-12, abs=1e-15), step
         smax = max(smax, abs(s_eng))
-        if step % 13 == 12:
+        if step % 29 == 28:
             before = s_eng
             e.rebuild()
             assert pair_s() == before                 # bitwise, never reset
     assert straddle == {True, False}
-    assert auto >= 5 and e.rebuilds - rebuilds0 - auto == 150 // 13
+    assert auto >= 5 and e.rebuilds - rebuilds0 - auto == 150 // 29
     assert smax > 1e-3                               # s really evolved
 
 

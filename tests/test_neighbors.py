@@ -176,3 +176,67 @@ def test_global_positions_by_cell_and_by_sort_agree():
     want2 = np.empty(4, np.int64)
     want2[np.argsort(k2)] = np.arange(4)
     assert np.array_equal(global_positions(C2, ids[few], 4, prm), want2)
+
+
+# ---------------------------------------------------------------------------------------
+# the rebuild test: the lists stay valid while no two displacements differ by the skin
+# ---------------------------------------------------------------------------------------
+def _extremes(d):
+    """The ``N_EXT`` extremes the integrator leaves for displacements d (n x 2)."""
+    d = np.asarray(d, float)
+    return np.array([d[:, 0].max(), (-d[:, 0]).max(), d[:, 1].max(), (-d[:, 1]).max(),
+                     (d ** 2).sum(axis=1).max()])
+
+
+def _walls(bottom=(0.0, 0.0), top=(0.0, 0.0)):
+    """Wall state with each wall displaced by (dx, dy) since the build."""
+    W = np.zeros((2, K.NW))
+    for side, (dx, dy) in enumerate((bottom, top)):
+        W[side, K.WOFFREF], W[side, K.WYREF] = 1.0, 20.0 * side
+        W[side, K.WOFF], W[side, K.WY] = 1.0 + dx, 20.0 * side + dy
+    return W
+
+
+@pytest.mark.parametrize("d, walls, expect, why", [
+    ([(0.15, 0.0)] * 3, _walls(), False,
+     "a block moved 0.15 < skin: no pair came closer; LAMMPS's test (skin/2) rebuilds"),
+    ([(0.25, 0.0)] * 3, _walls(), True, "the block slid 0.25 > skin past the walls"),
+    ([(0.25, 0.0)] * 3, _walls((0.25, 0.0), (0.25, 0.0)), False,
+     "grains and walls moved together by 0.25"),
+    ([(0.25, 0.0)] * 3, _walls((0.0, 0.0), (0.25, 0.0)), True,
+     "the top wall came along, the bottom one did not"),
+    ([(0.09, 0.0), (-0.09, 0.0)], _walls(), False, "two grains 0.18 apart, < skin"),
+    ([(0.11, 0.0), (-0.11, 0.0)], _walls(), True, "two grains 0.22 apart, > skin"),
+    ([(0.09, 0), (-0.09, 0), (0, 0.09), (0, -0.09)], _walls(), False,
+     "the box's diagonal 0.25 exceeds the skin but no two differ by more than 0.18"),
+    ([(0.7, 0.0)] * 3, _walls((0.7, 0.0), (0.7, 0.0)), True,
+     "everything moved together beyond the cap (half a cutoff, 0.6)"),
+])
+def test_rebuild_needed_hand_cases(d, walls, expect, why):
+    from mpigran.kernels.integrate import rebuild_needed
+    assert rebuild_needed(_extremes(d), walls, SKIN, 0.6) is expect, why
+
+
+def test_rebuild_needed_never_later_than_the_per_grain_test():
+    """Random displacements of grains and walls: whenever the largest grain and wall
+    displacements are within skin/2 (LAMMPS's test passes) no rebuild is asked for, and
+    whenever some pair of grains, or a grain and a wall, differ by more than the skin a
+    rebuild is asked for (the lists could miss a contact)."""
+    from mpigran.kernels.integrate import rebuild_needed
+    rng = np.random.default_rng(3)
+    asked = 0
+    for trial in range(3000):
+        n = int(rng.integers(1, 6))
+        common = rng.normal(0, 0.1, 2) * rng.integers(0, 2)
+        d = common + rng.normal(0, 0.06, (n, 2))
+        bw, tw = rng.normal(0, 0.06, 2), rng.normal(0, 0.06, 2)
+        need = rebuild_needed(_extremes(d), _walls(bw, tw), SKIN, 0.6)
+        asked += need
+        m = np.sqrt((d ** 2).sum(axis=1)).max()
+        if m <= 0.5 * SKIN and max(np.hypot(*bw), np.hypot(*tw)) <= 0.5 * SKIN:
+            assert not need
+        apart = max(np.hypot(*(a - b)) for a in d for b in d)
+        to_wall = max(np.hypot(*(a - w)) for a in d for w in (bw, tw))
+        if max(apart, to_wall) > SKIN:
+            assert need
+    assert 300 < asked < 2700          # both outcomes well represented

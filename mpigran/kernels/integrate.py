@@ -6,6 +6,7 @@ force, so one pass over the grains does both (as two separate additions, so the 
 those of the unfused scheme) together with the drift, the wrap into [0, l) on the very
 step a grain leaves it, and the displacement check for the neighbour list.
 """
+import numpy as np
 from numba import njit
 
 from .layout import (X, Y, VX, VY, W, R, IM, II, FX, FY, TQ, FDX, FDY, A_DAMP, M, XREF,
@@ -31,11 +32,63 @@ def _drift(G, C, i, vx, vy, dt, L):
     elif ddx < -0.5 * L:
         ddx += L
     ddy = y - C[i, YREF]
-    return ddx * ddx + ddy * ddy
+    return ddx, ddy
+
+
+# the extremes of the grains' displacements since the last build that decide a rebuild:
+# largest x, largest -x, largest y, largest -y, largest squared length (all maxima, so
+# that several ranks' combine by a max)
+N_EXT = 5
+
+
+@njit(cache=True, inline="always")
+def _store_extremes(ext, x0, x1, y0, y1, m2):
+    ext[0] = x0
+    ext[1] = x1
+    ext[2] = y0
+    ext[3] = y1
+    ext[4] = m2
 
 
 @njit(cache=True, error_model="numpy")
-def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None):
+def rebuild_needed(ext, Wst, skin, cap):
+    """Whether the lists built at the reference positions may miss a contact.
+
+    A pair can only come into contact unlisted if the difference of its two
+    displacements since the build exceeds the skin. LAMMPS's test bounds that difference
+    by twice the largest displacement (rebuild when a grain has moved skin/2); it also
+    never exceeds the diagonal of the box bounding all the displacements, which is far
+    smaller when the grains move together (a layer drifting or breathing as a block: in
+    the bench's sheared states the mean displacement is half the largest). The lists
+    stay valid while either bound holds. A wall contact is bounded likewise: the
+    grain's displacement plus the wall's, or the farthest corner of the box from the
+    wall's displacement. ``cap``: a rebuild also comes once any grain has moved this far
+    (half a cutoff), so that migration and the far-jump checks keep their meaning.
+    ``ext``: the global extremes (``N_EXT``)."""
+    m2 = ext[4]
+    if m2 > cap * cap:
+        return True
+    s2 = skin * skin
+    if 4.0 * m2 > s2:
+        bx = ext[0] + ext[1]
+        by = ext[2] + ext[3]
+        if bx * bx + by * by > s2:
+            return True
+    m = np.sqrt(m2)
+    for side in range(Wst.shape[0]):
+        wdx = Wst[side, WOFF] - Wst[side, WOFFREF]
+        wdy = Wst[side, WY] - Wst[side, WYREF]
+        a = m + np.sqrt(wdx * wdx + wdy * wdy)
+        if a * a > s2:
+            fx = max(ext[0] - wdx, wdx + ext[1])
+            fy = max(ext[2] - wdy, wdy + ext[3])
+            if fx * fx + fy * fy > s2:
+                return True
+    return False
+
+
+@njit(cache=True, error_model="numpy")
+def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None, ext=None):
     """Turn the accumulated contact forces into totals (contacts, then the background
     viscous force), close the step with a half kick and, if ``fused``, open the next
     (half kick, drift, wrap). Returns the largest squared displacement since the last
@@ -57,7 +110,10 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None):
     dt = prm[P_DT]
     L = prm[P_L]
     c = prm[P_VISC]
-    dmax = 0.0
+    # the displacement extremes in registers (stores to ext in the loop would be
+    # reloaded: numba cannot tell ext from G or C)
+    x0 = x1 = y0 = y1 = -np.inf
+    m2 = 0.0
     for i in range(n_own):
         vx = G[i, VX]
         vy = G[i, VY]
@@ -103,9 +159,13 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None):
         if fused:
             vx = vx + h * fx * im
             vy = vy + h * fy * im
-            d2 = _drift(G, C, i, vx, vy, dt, L)
-            if d2 > dmax:
-                dmax = d2
+            ddx, ddy = _drift(G, C, i, vx, vy, dt, L)
+            x0 = ddx if ddx > x0 else x0
+            x1 = -ddx if -ddx > x1 else x1
+            y0 = ddy if ddy > y0 else y0
+            y1 = -ddy if -ddy > y1 else y1
+            d2 = ddx * ddx + ddy * ddy
+            m2 = d2 if d2 > m2 else m2
             if frictional:
                 w = w + h * tq * ii
             F[i, FX] = 0.0
@@ -118,17 +178,19 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None):
         G[i, VY] = vy
         if frictional:
             G[i, W] = w
-    return dmax
+    if ext is not None:
+        _store_extremes(ext, x0, x1, y0, y1, m2)
 
 
 @njit(cache=True, error_model="numpy")
-def open_step(G, F, C, n_own, prm, frictional):
-    """Open a step from the stored totals: half kick, drift, wrap. Returns the largest
-    squared displacement since the last build."""
+def open_step(G, F, C, n_own, prm, frictional, ext):
+    """Open a step from the stored totals: half kick, drift, wrap; leaves the extremes
+    of the displacements since the last build in ``ext``."""
     h = 0.5 * prm[P_DT]
     dt = prm[P_DT]
     L = prm[P_L]
-    dmax = 0.0
+    x0 = x1 = y0 = y1 = -np.inf
+    m2 = 0.0
     for i in range(n_own):
         im = G[i, IM]
         vx = G[i, VX] + h * F[i, FX] * im
@@ -137,10 +199,14 @@ def open_step(G, F, C, n_own, prm, frictional):
         G[i, VY] = vy
         if frictional:
             G[i, W] = G[i, W] + h * F[i, TQ] * G[i, II]
-        d2 = _drift(G, C, i, vx, vy, dt, L)
-        if d2 > dmax:
-            dmax = d2
-    return dmax
+        ddx, ddy = _drift(G, C, i, vx, vy, dt, L)
+        x0 = ddx if ddx > x0 else x0
+        x1 = -ddx if -ddx > x1 else x1
+        y0 = ddy if ddy > y0 else y0
+        y1 = -ddy if -ddy > y1 else y1
+        d2 = ddx * ddx + ddy * ddy
+        m2 = d2 if d2 > m2 else m2
+    _store_extremes(ext, x0, x1, y0, y1, m2)
 
 
 @njit(cache=True, error_model="numpy")

@@ -5,10 +5,13 @@ the global wall-force reduction in between (``domain.py``); the arithmetic is th
 """
 from numba import njit
 
-from .layout import WFX, WFY, P_DT
+from .layout import WFX, WFY, P_DT, P_SKIN, P_CELL
 from .contact import clear_forces, pair_forces_frictional, pair_forces_frictionless, wall_forces
 from .exact import fix_value
-from .integrate import close_step, open_step, walls_open, walls_close
+import numpy as np
+
+from .integrate import (close_step, open_step, walls_open, walls_close, rebuild_needed,
+                        N_EXT)
 
 DONE, REBUILD = 0, 1
 
@@ -41,19 +44,21 @@ def set_wall_forces(Wst, accs):
 
 @njit(cache=True)
 def advance(G, F, C, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs,
-            nsteps, phase, lim2, A):
+            nsteps, phase, A):
     """Advance ``nsteps`` whole steps from a synchronised state (phase 0) or from a state
-    drifted and rebuilt but awaiting its forces (phase 1). Stops early, drifted, when a
-    grain or a wall has moved more than skin/2 (``lim2`` its square) since the last
-    build. ``A``: ``F``, or None for a loop without the energy audit. Returns (steps
-    completed, DONE or REBUILD)."""
+    drifted and rebuilt but awaiting its forces (phase 1). Stops early, drifted, when the
+    lists may miss a contact (``rebuild_needed``). ``A``: ``F``, or None for a loop
+    without the energy audit. Returns (steps completed, DONE or REBUILD)."""
     done = 0
     if nsteps <= 0:
         return 0, DONE
+    skin = prm[P_SKIN]
+    cap = 0.5 * prm[P_CELL]
+    ext = np.empty(N_EXT)
     if phase == 0:
-        d = open_step(G, F, C, n_own, prm, frictional)
-        dw = walls_open(Wst, prm)
-        if d > lim2 or dw > lim2:
+        open_step(G, F, C, n_own, prm, frictional, ext)
+        walls_open(Wst, prm)
+        if rebuild_needed(ext, Wst, skin, cap):
             return 0, REBUILD
     clear_from = 0
     while True:
@@ -63,11 +68,11 @@ def advance(G, F, C, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictio
         set_wall_forces(Wst, accs)
         done += 1
         if done == nsteps:
-            close_step(G, F, C, n_own, prm, frictional, False, True, A)
+            close_step(G, F, C, n_own, prm, frictional, False, True, A, ext)
             walls_close(Wst, prm)
             return done, DONE
-        d = close_step(G, F, C, n_own, prm, frictional, True, True, A)
+        close_step(G, F, C, n_own, prm, frictional, True, True, A, ext)
         walls_close(Wst, prm)
-        dw = walls_open(Wst, prm)
-        if d > lim2 or dw > lim2:
+        walls_open(Wst, prm)
+        if rebuild_needed(ext, Wst, skin, cap):
             return done, REBUILD
