@@ -31,7 +31,14 @@ def bench(scene, steps, warmup=50):
     stage = make_stage(scene.stages[0], 0)
     stage.start(sim, sim.prog)
     e = sim.engine
-    e.advance(warmup)           # compiles (or loads) every kernel
+    e.advance(warmup)           # compiles (or loads) every kernel of a step
+    # and of both kinds of rebuild (the one that reorders the rows comes every
+    # SORT_EVERY builds: on a fresh cache it would otherwise compile inside the timing)
+    from .engine import SORT_EVERY
+    e._unsorted = SORT_EVERY - 1
+    e.rebuild()
+    e.rebuild()
+    e.advance(1)
     w.barrier()
     r0 = e.rebuilds
     s0 = e.rebuild_seconds
