@@ -1,0 +1,166 @@
+"""Time to solution of the static protocol at each box size, from the results ledger, and
+what larger boxes would cost on a cluster by docs/SCALING.md's strip model.
+
+Reads the static points of a ledger (``docs/data/static/*.json``: each holds its wall
+time, steps, ranks and CPU) and prints, per box size L (grains per side) and friction:
+the points, ranks, steps (median, and the slowest point's), wall time (median, slowest)
+and grain-steps per second. The steps a point needs grow with L (the relaxation near the
+jump slows down); a power law steps ~ L^z through the per-size medians of the points
+nearest the jump gives the steps of 384x384 and 1024x1024 points. Their wall time on P
+ranks is the strip model's step time (``model.step_us``, fitted to a strong-scaling run
+of this machine) calibrated to the static runs' own measured rate: the model's step time
+scaled by the ratio of the measured to the modelled step at the largest measured size.
+
+    python scaling/time_to_solution.py docs/data/static --strong docs/strong.json \
+        --out docs/time_to_solution.md
+"""
+import argparse
+import glob
+import json
+import math
+import os
+import statistics
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import md_table, write  # noqa: E402
+import model  # noqa: E402
+
+# the paper's grains (SPEC §7): radius mean 0.5, Gaussian sigma 0.25 cut to [0.1, 0.9]
+PAPER_RMAX = 0.9
+TARGETS = {384: (16, 32, 64), 1024: (64, 128, 256)}
+
+
+def load(ledger):
+    pts = []
+    for path in sorted(glob.glob(os.path.join(ledger, "*.json"))):
+        with open(path) as f:
+            d = json.load(f)
+        if d.get("n_side") and d.get("wall_s") and d.get("steps"):
+            pts.append(d)
+    if not pts:
+        sys.exit(f"{ledger}: no static ledger points with wall time and steps")
+    return pts
+
+
+def z_step(d):
+    r = d["results"].get("2_step_strain") or d["results"].get("1_relax") or {}
+    return r.get("Z", float("nan"))
+
+
+def near_jump(points):
+    """The points whose Z after the step lies between the loose and the jammed values
+    (0.5 < Z < 3.5) or, where none does, the two nearest the jump on each side: the
+    slowest to relax, the ones a study must pay for."""
+    mid = [d for d in points if 0.5 < z_step(d) < 3.5]
+    if len(mid) >= 2:
+        return mid
+    loose = sorted((d for d in points if not z_step(d) >= 0.5), key=lambda d: -d["nu"])
+    rigid = sorted((d for d in points if z_step(d) >= 0.5), key=lambda d: d["nu"])
+    return loose[:2] + rigid[:2]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("ledger", help="a static study's ledger directory")
+    ap.add_argument("--strong", default=os.path.join(os.path.dirname(__file__), "..",
+                                                      "docs", "strong.json"),
+                    help="scaling/strong.py --json output to fit the model to")
+    ap.add_argument("--out")
+    a = ap.parse_args()
+    pts = load(a.ledger)
+    groups = {}
+    for d in pts:
+        groups.setdefault((d["n_side"], d["mu"]), []).append(d)
+    rows = []
+    per_size = {}
+    for (L, mu), ds in sorted(groups.items()):
+        steps = [d["steps"] for d in ds]
+        wall = [d["wall_s"] for d in ds]
+        rate = [L * L * d["steps"] / d["wall_s"] for d in ds]
+        ranks = sorted({d["ranks"] for d in ds})
+        cpus = sorted({d.get("cpu", "?") for d in ds})
+        nj = near_jump(ds)
+        per_size.setdefault(L, []).extend(nj)
+        rows.append([f"{L}x{L}", L * L, f"{mu:g}", len(ds), "/".join(map(str, ranks)),
+                     f"{statistics.median(steps) / 1e3:.0f}k", f"{max(steps) / 1e3:.0f}k",
+                     f"{statistics.median(d['steps'] for d in nj) / 1e3:.0f}k",
+                     f"{statistics.median(wall):.0f}", f"{max(wall):.0f}",
+                     f"{statistics.median(rate) / 1e6:.1f}", "; ".join(cpus)])
+    lines = ["Per point, the whole static protocol (compact, relax, step strain), from the "
+             f"ledger `{a.ledger}`:\n",
+             md_table(["size", "grains", "μ", "points", "ranks", "steps (median)",
+                       "steps (slowest)", "steps near the jump", "wall s (median)",
+                       "wall s (slowest)", "M grain-steps/s (median)", "CPU"], rows)]
+    sizes = sorted(per_size)
+    if len(sizes) < 2:
+        write("\n".join(lines), a.out)
+        return
+    xs = [math.log(L) for L in sizes]
+    ys = [math.log(statistics.median(d["steps"] for d in per_size[L])) for L in sizes]
+    n = len(xs)
+    mx, my = sum(xs) / n, sum(ys) / n
+    z = (sum((x - mx) * (y - my) for x, y in zip(xs, ys))
+         / sum((x - mx) ** 2 for x in xs))
+    c = math.exp(my - z * mx)
+    lines.append(f"\nSteps near the jump against L: steps ≈ {c:.3g} L^{z:.2f} (least squares "
+                 f"in log-log over L = {', '.join(map(str, sizes))}).\n")
+    with open(a.strong) as f:
+        prm = model.fit(json.load(f), "c316", "c100")
+    hw = model.halo(PAPER_RMAX, prm["skin"])
+    # the static runs' own rate at the largest measured size, on its ranks
+    Lm = sizes[-1]
+    big = per_size[Lm]
+    p_meas = statistics.median(d["ranks"] for d in big)
+    us_meas = statistics.median(1e6 * d["wall_s"] / d["steps"] for d in big)
+    rho = statistics.median(Lm * Lm / (d["scene_box_area"] if "scene_box_area" in d else
+                                        box_area(d)) for d in big)
+    length_m = math.sqrt(Lm * Lm / rho)
+    k = us_meas / model.step_us(p_meas, Lm * Lm, length_m, rho, hw, prm)
+    lines.append(f"Model calibrated to the {Lm}x{Lm} points ({p_meas} rank(s), "
+                 f"{us_meas:.0f} µs a step measured, start-up included): factor {k:.2f} "
+                 f"on the bench-fitted step time; ρ = {rho:.3f} grains per unit area, "
+                 f"halo {hw:.1f} (the paper's radii).\n")
+    proj = []
+    for L, plist in TARGETS.items():
+        N = L * L
+        length = math.sqrt(N / rho)
+        steps = c * L ** z
+        for p in (1,) + plist:
+            w = length / p
+            if p > 1 and w < hw:
+                proj.append([f"{L}x{L}", N, p, f"{steps / 1e6:.2f}M", "refused", "", ""])
+                continue
+            us = k * model.step_us(p, N, length, rho, hw, prm)
+            hours = us * 1e-6 * steps / 3600
+            eff = model.efficiency(p, N, length, rho, hw, prm)
+            proj.append([f"{L}x{L}", N, p, f"{steps / 1e6:.2f}M",
+                         f"{w:.0f}" if p > 1 else "–", f"{eff:.2f}",
+                         f"{hours:.2f} h ({hours * p:.1f} core-h)"])
+    lines.append(md_table(["size", "grains", "ranks", "steps", "strip width",
+                           "model efficiency", "wall time per point"], proj))
+    write("\n".join(lines), a.out)
+
+
+def box_area(d):
+    """l x h of a static point at its target solid fraction (h = l at the end of the
+    compaction): the grains' area over nu, from the scene's radii."""
+    import tomllib
+    sc = tomllib.loads(d["scene"])
+    nu = d["nu"]
+    g = sc.get("grains", {})
+    rm, sd = g.get("radius_mean", 0.5), g.get("radius_std", 0.25)
+    lo, hi = g.get("radius_min", 0.1), g.get("radius_max", 0.9)
+    # second moment of the Gaussian cut to [lo, hi], by quadrature
+    n = 2000
+    num = den = 0.0
+    for i in range(n):
+        r = lo + (hi - lo) * (i + 0.5) / n
+        wgt = math.exp(-0.5 * ((r - rm) / sd) ** 2)
+        num += wgt * r * r
+        den += wgt
+    return d["n_side"] ** 2 * math.pi * (num / den) / nu
+
+
+if __name__ == "__main__":
+    main()
