@@ -198,16 +198,27 @@ def test_shear_sweeps_through_report(tmp_path):
     for name in ("fig5_inertial.png", "fig6_gas_chains.png", "fig7_gas_islands.png"):
         assert (out / name).stat().st_size > 10_000, name
 
-    # the same CFBC runs as results-ledger points (no arrays): I and kappa the same,
-    # from the compaction's nu l h instead of the radii; eta, the drift and the gas
-    # measures as their run directories gave them when recorded
+    # the same CFBC runs, and the CVBC run, as results-ledger points (no arrays): I and
+    # kappa the same, from the compaction's nu l h instead of the radii; eta, the drift
+    # and the gas measures (means and snapshot by snapshot) as their run directories
+    # gave them when recorded; the report from the ledger alone draws no series (Fig. 3
+    # skipped, with a note) but the gas measures over strain
     from mpigran import ledger
     led = tmp_path / "ledger"
     led.mkdir()
-    for info in by_n.values():
+    cv_info = next(r for r in res["runs"] if "shear_cvbc" in r.kinds)
+    for info in list(by_n.values()) + [cv_info]:
         ledger.write_point(str(led / (os.path.basename(info.path) + ".json")),
-                           ledger.record(info.path, "cfbc_test"))
+                           ledger.record(info.path, "shear_test"))
     res2 = analysis.report([str(led)], str(tmp_path / "report_ledger"), n_boot=10)
+    assert any(n.startswith("Fig. 3 skipped") for n in res2["notes"])
+    cv1, cv2 = res["cvbc_measures"][0], res2["cvbc_measures"][0]
+    assert cv1["chains_series"]["strain"] and \
+        cv2["chains_series"] == json.loads(json.dumps(cv1["chains_series"]))
+    assert len(cv1["chains_series"]["gas_fraction"]) == cv1["chains"]["snapshots"]
+    assert np.mean(cv1["chains_series"]["spanning"]) == \
+        pytest.approx(cv1["chains"]["spanning_fraction"])
+    assert (tmp_path / "report_ledger" / "fig6_gas_chains.png").stat().st_size > 10_000
     rows2 = {r["N"]: r for r in json.loads(
         (tmp_path / "report_ledger" / "summary.json").read_text())["cfbc"]["runs"]}
     assert set(rows2) == set(rows) and res2["cfbc_measures"]
@@ -350,3 +361,27 @@ def test_fit_inertial_counts_distinct_inertial_numbers():
     assert analysis.fit_inertial(I, nu).nu_cs == pytest.approx(0.81, abs=1e-9)
     with pytest.raises(ValueError, match="distinct I"):
         analysis.fit_inertial(I, nu, b=None)
+
+
+def test_same_inertial_number_groups_points_of_one_I():
+    """Points of different (v, N) with I within 0.1 decade are one group; its spread is
+    that of the seed means, the single runs' beside it; soft (kappa < 1e3) and inertial
+    (I > 0.1) runs and lone I values make no group."""
+    from mpigran.analysis.critical import same_inertial_number
+
+    def run(v, N, I, nu, seed, kappa=1e5):
+        return {"mu": 0.5, "velocity": v, "N": N, "I": I, "kappa": kappa,
+                "nu_mean": nu, "seed": seed}
+    rows = [run(1e-4, 1e-6, 4.1e-3, 0.808, 1), run(1e-4, 1e-6, 4.1e-3, 0.810, 2),
+            run(1e-3, 1e-4, 4.3e-3, 0.812, 1), run(1e-3, 1e-4, 4.3e-3, 0.816, 2),
+            run(1e-2, 1e-2, 4.2e-3, 0.830, 1, kappa=100.0),     # soft: left out
+            run(1e-3, 1e-7, 0.12, 0.72, 1), run(1e-2, 1e-5, 0.12, 0.74, 1),  # I > 0.1
+            run(1e-4, 1e-2, 4e-5, 0.828, 1)]                    # alone at its I
+    g = same_inertial_number(rows)
+    assert len(g) == 1
+    assert [(p["v"], p["N"]) for p in g[0]["points"]] == [(1e-4, 1e-6), (1e-3, 1e-4)]
+    assert g[0]["spread"] == pytest.approx(0.814 - 0.809)
+    assert g[0]["spread_runs"] == pytest.approx(0.816 - 0.808)
+    # 0.12 decade apart: two groups of one, so none
+    rows[2]["I"] = rows[3]["I"] = 4.1e-3 * 10 ** 0.12
+    assert same_inertial_number(rows) == []

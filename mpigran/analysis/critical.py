@@ -78,8 +78,9 @@ def shear_measures(runs, kind, chains=True):
     """One row per run of a shear kind (``shear_cfbc`` or ``shear_cvbc``): the
     ``shear_table`` row plus ``N`` (the stress of I, κ and the load threshold), ``I``,
     ``kappa``, ``gamma_dot``, ``mu_eff``, ``eta``, ``eta_err``, ``eta_note`` and, for
-    runs with contact snapshots in the shear stage, ``chains`` (``run_means``) and
-    ``_snaps`` [(step, series row, ChainSnapshot)]."""
+    runs with contact snapshots in the shear stage, ``chains`` (``run_means``),
+    ``chains_series`` (``chain_series``: the measures snapshot by snapshot against
+    strain) and, from a run directory, ``_snaps`` [(step, series row, ChainSnapshot)]."""
     by_path = {r.path: r for r in runs}
     rows = []
     for t in shear_table(runs, kind):
@@ -104,7 +105,7 @@ def shear_measures(runs, kind, chains=True):
         row["kappa"] = stiffness_number(kn, n_load)
         row["mu_eff"] = (t["sigma_mean"] / t["N_mean"] if t["N_mean"] > 0
                          else float("nan"))
-        row["chains"], row["_snaps"], row["_snap_strain"] = {}, [], np.zeros(0)
+        row["chains"], row["chains_series"], row["_snaps"] = {}, {}, []
         stored = (getattr(info.run, "rec", None) or {}).get("measures")
         if stored and not info.series:
             # a results-ledger point: what its run directory gave when it was recorded
@@ -113,6 +114,7 @@ def shear_measures(runs, kind, chains=True):
                 if stored.get(k) is not None:
                     row[k] = stored[k]
             row["chains"] = stored.get("chains") or {}
+            row["chains_series"] = stored.get("chains_series") or {}
             rows.append(row)
             continue
         e, why = eta_over_shear_band(info, kind, row["gamma_dot"])
@@ -121,8 +123,9 @@ def shear_measures(runs, kind, chains=True):
         if chains and info.scene.get("output", {}).get("contacts") and n_load > 0:
             row["_snaps"] = _run_snapshots(info, kind, n_load, d)
             row["chains"] = run_means([c for _, _, c in row["_snaps"]])
-            row["_snap_strain"] = np.array([info.series["strain"][k]
-                                            for _, k, _ in row["_snaps"]])
+            row["chains_series"] = chain_series(
+                [float(info.series["strain"][k]) for _, k, _ in row["_snaps"]],
+                [c for _, _, c in row["_snaps"]])
         rows.append(row)
     return rows
 
@@ -130,7 +133,8 @@ def shear_measures(runs, kind, chains=True):
 def run_measures(run_dir, kind):
     """What a results-ledger point keeps of a shear run's analysis, which needs the run
     directory's series and snapshots (``shear_measures`` of that run alone): the
-    spectral slope, the drift of nu and the gas and chain means."""
+    spectral slope, the drift of nu, the gas and chain means and their values snapshot
+    by snapshot."""
     from .loading import load_runs
     rows = shear_measures(load_runs([run_dir]), kind)
     if not rows:
@@ -138,7 +142,22 @@ def run_measures(run_dir, kind):
     r = rows[0]
     out = {k: r.get(k) for k in ("eta", "eta_err", "eta_note", "nu_drift", "steady")}
     out["chains"] = r.get("chains") or {}
+    out["chains_series"] = r.get("chains_series") or {}
     return out
+
+
+def chain_series(strain, snaps):
+    """The gas and chain measures snapshot by snapshot (lists against ``strain``): what
+    a figure of their course in time needs, small enough for a results-ledger point."""
+    if not snaps:
+        return {}
+    return {"strain": [float(x) for x in strain],
+            "gas_fraction": [float(c.gas_fraction) for c in snaps],
+            "chain_fraction": [float(c.chain_fraction) for c in snaps],
+            "islands": [int(c.islands) for c in snaps],
+            "island_size_mean": [float(c.island_mean) for c in snaps],
+            "island_size_max": [int(c.island_max) for c in snaps],
+            "spanning": [bool(c.spanning) for c in snaps]}
 
 
 def _run_snapshots(info, kind, n_load, d):
@@ -212,6 +231,39 @@ def inertial_fits(rows, kappa_min=KAPPA_MIN, I_max=I_MAX, n_boot=200):
                 e[key] = None
                 e[key + "_error"] = str(err)
         out[mu] = e
+    return out
+
+
+def same_inertial_number(rows, kappa_min=KAPPA_MIN, I_max=I_MAX, dex=0.1):
+    """How closely CFBC points of different (v, N) but the same I agree in <nu> on the
+    rigid branch (kappa >= kappa_min, I <= I_max): per mu, the (v, N) points (means over
+    their seeds) grouped along I, a group holding the points within ``dex`` decades of
+    its smallest I, and for each group of two or more points their I range, the spread
+    of their seed means (max - min) and that of their single runs. The grid's
+    applied stresses and speeds step by half a decade, so a group is one I."""
+    out = []
+    for mu in sorted({round(t["mu"], 6) for t in rows}):
+        pts = {}
+        for t in rows:
+            if round(t["mu"], 6) == mu and t["kappa"] >= kappa_min and 0 < t["I"] <= I_max \
+                    and np.isfinite(t["nu_mean"]):
+                pts.setdefault((t["velocity"], t["N"]), []).append(t)
+        pts = sorted(((float(np.mean([t["I"] for t in ts])),
+                       float(np.mean([t["nu_mean"] for t in ts])), vn, ts)
+                      for vn, ts in pts.items()), key=lambda p: p[0])
+        k = 0
+        while k < len(pts):
+            grp = [p for p in pts[k:] if math.log10(p[0] / pts[k][0]) < dex]
+            k += len(grp)
+            if len(grp) < 2:
+                continue
+            means = [p[1] for p in grp]
+            single = [t["nu_mean"] for p in grp for t in p[3]]
+            out.append({"mu": mu, "I_min": grp[0][0], "I_max": grp[-1][0],
+                        "points": [{"v": p[2][0], "N": p[2][1], "I": p[0], "nu_mean": p[1],
+                                    "seeds": len(p[3])} for p in grp],
+                        "spread": max(means) - min(means),
+                        "spread_runs": max(single) - min(single)})
     return out
 
 

@@ -33,6 +33,33 @@ def _mu_color(mu):
     return _MU_COLOR.get(round(mu, 6), "tab:green")
 
 
+def nu_key(nu):
+    """A box solid fraction as a grouping key: four decimals (0.8125 and 0.812 apart)."""
+    return round(float(nu), 4)
+
+
+def nu_text(nu):
+    """A box solid fraction as text: three decimals, four where it needs them."""
+    s = f"{float(nu):.4f}"
+    return s[:-1] if s.endswith("0") else s
+
+
+def group_colors(groups):
+    """A colour per (mu, v) group: mu = 0.5 (and any other mu > 0) along plasma, mu = 0
+    along the greens, the slowest v darkest, so that one figure's many (mu, v) lines
+    and the same groups in the other figures read alike."""
+    from matplotlib import colormaps
+    out = {}
+    for mu in sorted({g[0] for g in groups}):
+        vs = sorted({g[1] for g in groups if g[0] == mu})
+        cmap, lo, hi = (colormaps["Greens"], 0.55, 0.95) if mu == 0 else \
+            (colormaps["plasma"], 0.0, 0.82)
+        pos = np.linspace(hi, lo, len(vs)) if mu == 0 else np.linspace(lo, hi, len(vs))
+        for v, p in zip(vs, pos):
+            out[(mu, v)] = cmap(float(p))
+    return out
+
+
 _PALETTE = ("k", "tab:orange", "tab:purple", "tab:cyan", "tab:olive", "tab:brown",
             "tab:pink")
 
@@ -189,6 +216,15 @@ def _draw_packing(ax, snap, walls, fn_ref, title, face=None):
     ax.set_ylabel("y / x0")
     ax.set_title(title, fontsize=9)
     return int(fn.size)
+
+
+def _ledger_hint(runs, kind):
+    """What to add to a note on a missing picture when some runs of ``kind`` are
+    results-ledger points (they keep no series and no snapshots)."""
+    if any(kind in r.kinds and not r.series for r in runs):
+        return (" Results-ledger points keep no snapshots: report their run directories "
+                "for this picture.")
+    return ""
 
 
 def _contact_runs(runs, kind):

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .critical import (ETA_BAND, fit_summary, inertial_fits, lasting_note, shear_measures,
-                       summary_rows)
+from .critical import (ETA_BAND, fit_summary, inertial_fits, lasting_note,
+                       same_inertial_number, shear_measures, summary_rows)
 from .critical_figures import fig_gas_measures, fig_inertial, fig_islands
 from .finite_size import fig_finite_size, finite_size, finite_size_md, wall_bands
 from .loading import PAPER, load_runs
@@ -135,7 +135,7 @@ def report(dirs, out_dir, n_boot=100):
             md += ["Spectral slopes over seeds (mean ± standard error of the seeds' eta; "
                    "paper: ~0 below nu_c, ~-2 above):", ""]
             md.append(_md_table(["nu", "v", "seeds", "eta mean ± sem", "eta range"],
-                                [[_f(g["nu"], 3), f"{g['velocity']:g}", str(g["n"]),
+                                [[_f(g["nu"], 4), f"{g['velocity']:g}", str(g["n"]),
                                   _pm(g["eta_mean"], g["eta_sem"], 2),
                                   f"{g['eta_min']:.2f} … {g['eta_max']:.2f}"]
                                  for g in groups]))
@@ -163,13 +163,14 @@ def report(dirs, out_dir, n_boot=100):
         md += ["", "nu drift: mean nu over the last quarter of the stage minus that over "
                "the third quarter; (!) marks a drift above max(3 sem, 0.002), i.e. a layer "
                "that has not reached its steady state within the stage."]
-        # (a results-ledger point has no series: its drift is unknown, not flagged)
+        # (a results-ledger point has no series: its drift as recorded, no nu range)
         bad = [t for t in cf if t.get("steady") is False]
         if bad:
             notes.append(f"{len(bad)} CFBC run(s) not steady in the averaging window: " +
-                         ", ".join(f"`{_label(t['path'])}` (nu "
-                                   f"{t['nu_start']:.3f} at the first shear row, "
-                                   f"{t['nu_min']:.3f}–{t['nu_max']:.3f} over the stage)"
+                         ", ".join(f"`{_label(t['path'])}` (" + (
+                             f"nu {t['nu_start']:.3f} at the first shear row, "
+                             f"{t['nu_min']:.3f}–{t['nu_max']:.3f} over the stage)"
+                             if "nu_start" in t else f"nu drift {t['nu_drift']:+.4f})")
                                    for t in bad[:8]))
         md += ["", "Paper: <nu> ≈ 0.805 for N in 1e-6..1e-3 at v = 1e-4 (mu = 0.5), "
                "above nu_c at N = 1e-2, below it at v = 1e-3 with N <= 1e-5; "
@@ -189,6 +190,7 @@ def report(dirs, out_dir, n_boot=100):
     if cfm or cvm:
         md += _critical_md(runs, cfm, cvm, ifits, fits, out, figures, notes)
     summary = {"cfbc": {"runs": summary_rows(cfm), "inertial_fit": fit_summary(ifits),
+                        "same_I": same_inertial_number(cfm),
                         "eta_band_over_shear_rate": list(ETA_BAND)},
                "cvbc": {"runs": summary_rows(cvm)},
                "static": {"finite_size": {f"{mu:g}": {"sizes": {str(L): v for L, v in
@@ -384,6 +386,19 @@ def _critical_md(runs, cfm, cvm, ifits, static, out, figures, notes):
                             else "1 (fixed)", f"{f.n} ({f.seeds} seeds)", f.errors])
         md.append(_md_table(["mu", "form", "nu_cs", "a", "b", "runs", "errors"], tab))
         md.append("")
+        same = same_inertial_number(cfm)
+        if same:
+            md += [f"Runs of different (v, N) at the same I (kappa >= {KAPPA_MIN:g}, I <= "
+                   f"{I_MAX:g}; points within 0.1 decade of I grouped): the spread of "
+                   "their <nu> (seed means), and of the single runs in the group.", ""]
+            md.append(_md_table(
+                ["mu", "I", "(v, N) points", "<nu> of the points", "spread", "spread of "
+                 "single runs"],
+                [[_f(g["mu"], 2), f"{g['I_min']:.2g}–{g['I_max']:.2g}",
+                  ", ".join(f"({p['v']:g}, {p['N']:g})" for p in g["points"]),
+                  ", ".join(f"{p['nu_mean']:.4f}" for p in g["points"]),
+                  f"{g['spread']:.4f}", f"{g['spread_runs']:.4f}"] for g in same]))
+            md.append("")
         ref = [f"the paper's nu_c(mu={mu:g}) = {v}" for mu, v in PAPER["cfbc_nu_c"].items()
                if mu in ifits]
         st = [f"the static fit's nu_c(mu={mu:g}, {size}) = {e['power'].nu_c:.3f}"

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from .loading import PAPER, _shear_rows, _steady
-from .plotting import (_contact_runs, _draw_packing, _mu_color, _new_figure, _palette,
-                       _save, _wall_positions)
+from .plotting import (_contact_runs, _draw_packing, _ledger_hint, _mu_color, _new_figure,
+                       _palette, _save, _wall_positions, group_colors, nu_key, nu_text)
 from .spectra import eta_by_point
 from .tables import cfbc_points
 
@@ -19,7 +19,8 @@ def fig_force_chains(runs, out_dir, notes):
              for r, frames in _contact_runs(runs, "shear_cvbc") if len(frames) >= 2]
     if not cands:
         notes.append("Fig. 1 skipped: no CVBC run with at least two shear-stage snapshots "
-                     "saved with contacts (`[output] contacts = true`, `snapshot_every`).")
+                     "saved with contacts (`[output] contacts = true`, `snapshot_every`)."
+                     + _ledger_hint(runs, "shear_cvbc"))
         return None, None
     cands.sort(key=lambda c: c[0])
     _, info, frames = cands[0]
@@ -38,8 +39,9 @@ def fig_force_chains(runs, out_dir, notes):
         if walls is None:
             notes.append("Fig. 1 skipped: the run has no /walls.")
             return None, None
+        # (+ 0.0: a stress of -0.0 reads as 0)
         title = (f"({lab}) step {step}, strain {s['strain'][k]:.3f}: Z = {s['Z'][k]:.2f}, "
-                 f"sigma = {s['sigma'][k]:.2e}, N = {s['N'][k]:.2e}")
+                 f"sigma = {s['sigma'][k] + 0.0:.2e}, N = {s['N'][k] + 0.0:.2e}")
         counts.append(_draw_packing(ax, snap, walls, fn_ref, title))
     v = info.result("shear_cvbc")[1].get("velocity", float("nan"))
     fig.suptitle(f"Force chains, CVBC {info.size_label}, mu = {info.mu:g}, "
@@ -58,9 +60,15 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
         notes.append("Fig. 3 skipped: no CVBC shear runs.")
         return None
     by_run = {r.path: r for r in runs}
-    nus = sorted({round(row["nu_mean"], 3) for row in table})
+    # a results-ledger point keeps no series: nothing of it to draw here
+    table = [t for t in table if by_run[t["path"]].series]
+    if not table:
+        notes.append("Fig. 3 skipped: the CVBC runs are results-ledger points, which keep "
+                     "no series (report their run directories for Fig. 3).")
+        return None
+    nus = sorted({nu_key(row["nu_mean"]) for row in table})
     velocities = sorted({row["velocity"] for row in table})
-    several_v = any(len({row["velocity"] for row in table if round(row["nu_mean"], 3) == n})
+    several_v = any(len({row["velocity"] for row in table if nu_key(row["nu_mean"]) == n})
                     > 1 for n in nus)
     nrow = len(nus) + (1 if several_v else 0)
     fig = _new_figure(15.5, 2.7 * nrow + 0.7, layout="constrained")
@@ -74,12 +82,12 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
         # would sit on the panel's title
         sig = [np.nanmax(np.abs(by_run[t["path"]].series["sigma"][
             _shear_rows(by_run[t["path"]], "shear_cvbc")[0]]), initial=0.0)
-            for t in table if round(t["nu_mean"], 3) == n]
+            for t in table if nu_key(t["nu_mean"]) == n]
         top = max(sig, default=0.0)
         scale = 10.0 ** np.floor(np.log10(top)) if top > 0 and np.isfinite(top) else 1.0
-        for v in sorted({t["velocity"] for t in table if round(t["nu_mean"], 3) == n}):
+        for v in sorted({t["velocity"] for t in table if nu_key(t["nu_mean"]) == n}):
             col = cmap[v]
-            group = sorted((t for t in table if round(t["nu_mean"], 3) == n and
+            group = sorted((t for t in table if nu_key(t["nu_mean"]) == n and
                             t["velocity"] == v), key=lambda t: t["seed"])
             psds = []
             for k, row in enumerate(group):
@@ -128,9 +136,9 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
         aZ.set_ylabel("Z")
         aS.set_ylabel("sigma (top wall)" + (f" / {scale:.0e}" if scale != 1.0 else ""))
         aP.set_ylabel("P_sigma(f)")
-        aZ.set_title(f"nu = {n:.3f}: coordination number", fontsize=9)
-        aS.set_title(f"nu = {n:.3f}: shear stress", fontsize=9)
-        aP.set_title(f"nu = {n:.3f}: spectrum of sigma (steady part)", fontsize=9)
+        aZ.set_title(f"nu = {nu_text(n)}: coordination number", fontsize=9)
+        aS.set_title(f"nu = {nu_text(n)}: shear stress", fontsize=9)
+        aP.set_title(f"nu = {nu_text(n)}: spectrum of sigma (steady part)", fontsize=9)
         for ax in (aZ, aS):
             ax.set_xlabel("strain")
             ax.grid(alpha=0.3)
@@ -143,7 +151,7 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
         zero = []
         for ax, key, name in ((axes[-1][0], "sigma", "<sigma>"), (axes[-1][1], "N", "<N>")):
             for n in nus:
-                sel = [t for t in table if round(t["nu_mean"], 3) == n]
+                sel = [t for t in table if nu_key(t["nu_mean"]) == n]
                 vs = np.array(sorted({t["velocity"] for t in sel}))
                 if vs.size < 2:
                     continue
@@ -158,11 +166,11 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
                               for v in vs])
                 pos = m > 0
                 if not pos.all():
-                    zero.append(f"{name} at nu = {n:.3f}, v = "
+                    zero.append(f"{name} at nu = {nu_text(n)}, v = "
                                 + ", ".join(f"{x:g}" for x in vs[~pos]))
                 if pos.sum() >= 1:
                     line = ax.errorbar(vs[pos], m[pos], yerr=e[pos], fmt="o-", ms=4,
-                                       capsize=2, label=f"nu = {n:.3f}")
+                                       capsize=2, label=f"nu = {nu_text(n)}")
                     col = line[0].get_color()
                     each = [(t["velocity"], t[f"{key}_mean"]) for t in sel
                             if t[f"{key}_mean"] > 0]
@@ -199,73 +207,95 @@ def fig_cvbc(runs, table, spectra, out_dir, notes):
 
 
 def fig_cfbc(table, fits, out_dir, notes):
+    """Fig. 4: the steady <nu> and <Z> against the applied N, one line per (mu, v) (the
+    mean over seeds, each run faint; colour: v along one colour map per mu, marker: mu),
+    the paper's points and nu_c, the static fit's nu_c; one legend under both panels.
+    Layers decompacted far below the critical range are marked on the bottom edge with
+    their values, so the range stays readable."""
     if not table:
         notes.append("Fig. 4 skipped: no CFBC shear runs.")
         return None
-    fig = _new_figure(12, 6.4, layout="constrained")
+    fig = _new_figure(12, 6.6, layout="constrained")
     axn, axz = fig.subplots(1, 2)
-    groups = sorted({(t["mu"], t["velocity"]) for t in table})
-    markers = ["o", "s", "^", "D", "v"]
-    for g, (mu, v) in enumerate(groups):
-        sel = sorted((t for t in table if (t["mu"], t["velocity"]) == (mu, v)),
+    groups = sorted({(round(t["mu"], 6), t["velocity"]) for t in table})
+    colors = group_colors(groups)
+    markers = {0.5: "o", 0.0: "s"}
+    v_min = min(t["velocity"] for t in table)
+    handles = []
+    for mu, v in groups:
+        sel = sorted((t for t in table if (round(t["mu"], 6), t["velocity"]) == (mu, v)),
                      key=lambda t: t["N_applied"])
-        col = _mu_color(mu)
-        ls = "-" if v == min(t["velocity"] for t in table) else "--"
-        mk = markers[g % len(markers)]
+        col = colors[(mu, v)]
+        mk = markers.get(mu, "^")
         pts = cfbc_points(sel)
         n_runs = max(p["runs"] for p in pts)
-        kw = dict(fmt=mk + ls, color=col, ms=5, capsize=3, lw=0.9,
+        kw = dict(fmt=mk + ("-" if mu else "--"), color=col, ms=5, capsize=3,
+                  lw=1.8 if v == v_min else 1.0,
                   label=f"mu = {mu:g}, v = {v:g}" +
                         (f" (mean of up to {n_runs} runs)" if n_runs > 1 else ""))
         N = np.array([p["N"] for p in pts])
         bad = np.array([not p["steady"] for p in pts])
         for ax, key in ((axn, "nu"), (axz, "Z")):
             y = np.array([p[key + "_mean"] for p in pts])
-            ax.errorbar(N, y, yerr=[p[key + "_std"] for p in pts], **kw)
+            h = ax.errorbar(N, y, yerr=[p[key + "_std"] for p in pts], **kw)
+            if ax is axn:
+                handles.append(h)
             if n_runs > 1:     # the single runs, faint
                 ax.plot([t["N_applied"] for t in sel], [t[key + "_mean"] for t in sel],
                         mk, color=col, ms=3, alpha=0.35, zorder=1)
             if bad.any():      # most runs not steady in the averaging window: white dot
                 ax.plot(N[bad], y[bad], mk, color="w", ms=2.5, zorder=5)
-    # keep the critical range readable: far-decompacted layers go to the bottom edge
-    nu_all = np.array([t["nu_mean"] for t in table])
+    # keep the critical range readable: far-decompacted layers (their mean over seeds)
+    # go to the bottom edge, their values noted once per N
+    pts_all = [(p["N"], p["nu_mean"]) for mu, v in groups for p in cfbc_points(
+        [t for t in table if (round(t["mu"], 6), t["velocity"]) == (mu, v)])]
+    nu_all = np.array([q[1] for q in pts_all])
     lo = min(0.76, float(np.nanmin(nu_all[nu_all > 0.7])) - 0.01) if (nu_all > 0.7).any() \
         else None
     if lo is not None and (nu_all < lo).any():
         axn.set_ylim(lo, max(0.87, float(np.nanmax(nu_all)) + 0.01))
-        for t in table:
-            if t["nu_mean"] < lo:
-                axn.annotate(f"<nu> = {t['nu_mean']:.2f}", (t["N_applied"], lo),
-                             xytext=(t["N_applied"], lo + 0.012), ha="center", fontsize=7,
-                             arrowprops=dict(arrowstyle="->", color="0.3"))
-    mus = sorted({t["mu"] for t in table})
-    for mu in mus:
-        ref = PAPER["cfbc_nu_c"].get(round(mu, 6))
+        below = {}
+        for n, nu in pts_all:
+            if nu < lo:
+                below.setdefault(n, []).append(nu)
+        for n in below:
+            axn.plot([n], [lo], "v", color="0.3", ms=6, clip_on=False, zorder=6)
+        # one note in the empty dense-N corner, not beside the marks (the lines of the
+        # other v pass there)
+        axn.text(0.98, 0.03, "below the axis (▼), mean <nu>:\n" + "\n".join(
+            f"N = {n:g}: " + ", ".join(f"{x:.2f}" for x in sorted(vals))
+            for n, vals in sorted(below.items())), transform=axn.transAxes, ha="right",
+            va="bottom", fontsize=7, color="0.3")
+    for mu in sorted({round(t["mu"], 6) for t in table}):
+        ref = PAPER["cfbc_nu_c"].get(mu)
         if ref is not None:
-            axn.axhline(ref, color=_mu_color(mu), ls=":", lw=0.9,
-                        label=f"paper nu_c(mu={mu:g}) = {ref}")
+            handles.append(axn.axhline(ref, color=_mu_color(mu), ls=":", lw=0.9,
+                                       label=f"paper nu_c(mu={mu:g}) = {ref}"))
         for key in ((mu, "all"), (mu, "24x24"), (mu, "12x12")):
             if key in fits and "power" in fits[key]:
-                axn.axhline(fits[key]["power"].nu_c, color=_mu_color(mu), ls="-.", lw=0.8,
-                            label=f"static fit nu_c(mu={mu:g}, {key[1]}) = "
-                                  f"{fits[key]['power'].nu_c:.3f}")
+                handles.append(axn.axhline(
+                    fits[key]["power"].nu_c, color=_mu_color(mu), ls="-.", lw=0.8,
+                    label=f"static fit nu_c(mu={mu:g}, {key[1]}) = "
+                          f"{fits[key]['power'].nu_c:.3f}"))
                 break
     pn = [p for p in PAPER["cfbc"]]
-    axn.errorbar([p[2] for p in pn], [p[3] for p in pn], yerr=[p[4] for p in pn], fmt="*",
-                 color="0.3", ms=9, mfc="none", capsize=3, label="paper (mu=0.5, v=1e-4)")
+    handles.append(axn.errorbar([p[2] for p in pn], [p[3] for p in pn],
+                                yerr=[p[4] for p in pn], fmt="*", color="0.3", ms=9,
+                                mfc="none", capsize=3, label="paper (mu=0.5, v=1e-4)"))
     axz.errorbar([p[2] for p in pn], [p[5] for p in pn], yerr=[p[6] for p in pn], fmt="*",
-                 color="0.3", ms=9, mfc="none", capsize=3, label="paper (mu=0.5, v=1e-4)")
+                 color="0.3", ms=9, mfc="none", capsize=3)
     for ax, lab, t in ((axn, "steady <nu> (± std)", "(a) steady solid fraction"),
                        (axz, "steady <Z> (± std)", "(b) coordination number")):
         ax.set_xscale("log")
         ax.set_xlabel("applied normal stress N")
         ax.set_ylabel(lab)
         ax.set_title(t, fontsize=10)
-        ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2,
-                  frameon=False)
+        ax.grid(alpha=0.3)
+    fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=7.5,
+               frameon=False)
     fig.suptitle("CFBC shear: the layer's own solid fraction (second half of the stage; "
-                 "white dot: most runs still drifting in that window)", fontsize=10)
+                 "bold: the slowest v; white dot: most runs still drifting in that window)",
+                 fontsize=10)
     return _save(fig, Path(out_dir) / "fig4_cfbc.png")
 
 
@@ -285,7 +315,8 @@ def fig_cfbc_chains(runs, out_dir, notes, targets=(1e-6, 1e-3)):
             cands.append((r, frames, res, n_app))
     if not cands:
         notes.append("Fig. 4 force chains skipped: no CFBC run with shear-stage snapshots "
-                     "saved with contacts (`[output] contacts = true`, `snapshot_every`).")
+                     "saved with contacts (`[output] contacts = true`, `snapshot_every`)."
+                     + _ledger_hint(runs, "shear_cfbc"))
         return None, []
     mus = {round(c[0].mu, 6) for c in cands}
     mu = 0.5 if 0.5 in mus else sorted(mus)[-1]

@@ -94,7 +94,7 @@ def eta_by_point(table, spectra):
     groups = {}
     for t in table:
         if t["path"] in spectra:
-            groups.setdefault((round(t["nu_mean"], 3), t["velocity"]), []).append(
+            groups.setdefault((round(t["nu_mean"], 4), t["velocity"]), []).append(
                 spectra[t["path"]].eta)
     out = []
     for (nu, v), etas in sorted(groups.items()):

@@ -93,6 +93,12 @@ def shear_table(runs, kind):
                 if q >= 2 else float("nan")
             row["steady"] = bool(np.isfinite(row["nu_drift"]) and
                                  abs(row["nu_drift"]) <= max(3 * row["nu_sem"], 2e-3))
+        else:
+            # a results-ledger point: the drift its run directory gave when recorded
+            stored = (getattr(r.run, "rec", None) or {}).get("measures") or {}
+            for k in ("nu_drift", "steady"):
+                if stored.get(k) is not None:
+                    row[k] = stored[k]
         rows.append(row)
     return rows
 
