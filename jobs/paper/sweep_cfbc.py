@@ -11,6 +11,9 @@ Then the report (<nu> and <Z> against N).
 
     # the critical state up close (issue 16): the (v, N) grid, into the results ledger
     nice -n 19 python jobs/paper/sweep_cfbc.py --grid --study cfbc_grid --out runs/cfbc_grid
+    # larger layers at the 24x24 layer's shear rate (issue 17): v = 1e-3's, N = 1e-5, 1e-3
+    nice -n 19 python jobs/paper/sweep_cfbc.py --grid --n-side 48 --mu 0.5 --velocity 1e-3 \
+        --normal-stress 1e-5 1e-3 --seeds 1 --study cfbc_large --out runs/cfbc_large
 
 Resumable: finished points (a /results/<i>_shear_cfbc group, or a ledger file of the same
 scene under today's protocol) are skipped, interrupted ones continue from their
@@ -62,9 +65,14 @@ SNAPSHOTS = 40
 DT = 0.0475          # the default dt of the paper's grains (t_col/50), to space snapshots
 
 
-def grid_points(seeds=(1, 2, 3), strain=GRID_STRAIN):
-    """(v, N) grid points, highest velocity first within a seed (cheapest first)."""
+def grid_points(seeds=(1, 2, 3), strain=GRID_STRAIN, n_side=24):
+    """(v, N) grid points, highest velocity first within a seed (cheapest first). A box
+    of another size (``n_side``) is sheared at the 24x24 layer's shear rate v / H, so
+    that the inertial number matches (SPEC §8): its points are named by that v, with
+    the size in front (``cfbc_n48_...``)."""
     out = []
+    big = n_side != 24
+    tag = f"n{n_side}_" if big else ""
     for seed in seeds:
         spec = [(0.5, v, n) for v in GRID_V for n in GRID_N
                 if seed <= 2 or v <= 1e-3]
@@ -73,11 +81,14 @@ def grid_points(seeds=(1, 2, 3), strain=GRID_STRAIN):
         for mu, v, n in sorted(spec, key=lambda t: (-t[1], t[2], t[0])):
             steps = strain * H / (v * DT)
             every = max(1000, int(round(steps / SNAPSHOTS, -2)))
+            drive = (f"stages.2.shear_rate={v / H:.6g}" if big
+                     else f"stages.2.velocity={v}")
             out.append(Point(
-                name=f"cfbc_mu{fmt(mu)}_v{fmt(v)}_N{fmt(n)}_e{fmt(strain)}_s{seed}",
+                name=f"cfbc_{tag}mu{fmt(mu)}_v{fmt(v)}_N{fmt(n)}_e{fmt(strain)}_s{seed}",
                 scene=SCENE,
                 overrides=[f"contact.mu={mu}", f"grains.seed={seed}",
-                           f"stages.2.velocity={v}", f"stages.2.normal_stress={n}",
+                           *([f"grains.n_side={n_side}"] if big else []),
+                           drive, f"stages.2.normal_stress={n}",
                            f"stages.2.strain={strain}",
                            f"stages.2.ramp_time={RAMP_FRACTION * strain * H / v:.6g}",
                            f"output.snapshot_every={every}",
@@ -97,18 +108,25 @@ def main(argv=None):
                     help="the (v, N) grid of the critical state study (issue 16): "
                          f"v = {', '.join(fmt(v) for v in GRID_V)}, N = 1e-7..1e-2, "
                          f"strain {fmt(GRID_STRAIN)}, {SNAPSHOTS} contact snapshots each")
+    ap.add_argument("--n-side", type=int, default=24,
+                    help="with --grid: grains per side; other sizes than 24 are sheared at "
+                         "the 24x24 layer's shear rate (v / 24) so that I matches")
     args = ap.parse_args(argv)
     if args.grid:
         pts = grid_points(tuple(args.seeds) if args.seeds != [1] else (1, 2, 3),
-                          args.strain or GRID_STRAIN)
+                          args.strain or GRID_STRAIN, args.n_side)
         for k, col in (("mu", 0), ("velocity", 1), ("normal_stress", 2)):
             keep = getattr(args, k)
             if keep:
                 key = {"mu": "contact.mu=", "velocity": "stages.2.velocity=",
                        "normal_stress": "stages.2.normal_stress="}[k]
+                scale = 1.0
+                if k == "velocity" and args.n_side != 24:
+                    key, scale = "stages.2.shear_rate=", 1.0 / H
                 pts = [p for p in pts if any(
                     abs(float(next(o for o in p.overrides if o.startswith(key))
-                              .split("=")[1]) - x) <= 1e-12 * max(abs(x), 1e-300)
+                              .split("=")[1]) - x * scale) <= 1e-5 * max(abs(x * scale),
+                                                                          1e-300)
                     for x in keep)]
         return main_common(args, pts)
     spec = REDUCED if args.reduced else FULL
