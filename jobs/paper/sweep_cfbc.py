@@ -26,6 +26,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from sweeplib import Point, common_args, fmt, main_common, run_points  # noqa: E402,F401
 
 SCENE = "cfbc_24x24.toml"
+RATE_SCENE = "cfbc_rate.toml"      # the same layer driven at a shear rate
 N_ALL = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
 # (mu, v, N, strain)
 FULL = [(0.5, 1e-4, n, 1.0) for n in N_ALL] + [(0.5, 1e-3, n, 1.0) for n in N_ALL] + \
@@ -85,7 +86,7 @@ def grid_points(seeds=(1, 2, 3), strain=GRID_STRAIN, n_side=24):
                      else f"stages.2.velocity={v}")
             out.append(Point(
                 name=f"cfbc_{tag}mu{fmt(mu)}_v{fmt(v)}_N{fmt(n)}_e{fmt(strain)}_s{seed}",
-                scene=SCENE,
+                scene=RATE_SCENE if big else SCENE,
                 overrides=[f"contact.mu={mu}", f"grains.seed={seed}",
                            *([f"grains.n_side={n_side}"] if big else []),
                            drive, f"stages.2.normal_stress={n}",
