@@ -55,3 +55,57 @@ def test_extrapolation_with_few_sizes_bounds_lambda():
     assert ext["lambda_range"] == [0.5, 2.0]
     # lambda = 1 is the middle fit: exact; the others widen the error bar
     assert abs(ext["nu_inf"] - NU_INF) < 1e-9 and ext["nu_inf_err"] > 0
+
+
+def test_bulk_jump_removes_a_wall_share_falling_as_one_over_L():
+    """Built sweeps whose interior is always 4 B / L denser than the nominal nu (the wall
+    bands, 4 of the L rows, B looser): the interior's jump then sits at nu_c(L) + 4 B / L,
+    and with nu_c(L) = nu_inf - 4 B / L it is nu_inf at every size."""
+    from mpigran.analysis.finite_size import bulk_jumps
+    B = 0.075
+    rows = []
+    bands = {}
+    grid = np.round(np.arange(0.76, 0.86 + 1e-9, STEP), 6)
+    for L in (24, 48, 96):
+        for s in (1, 2, 3):
+            jump = NU_INF - 4 * B / L
+            for nu in grid:
+                path = f"L{L}s{s}nu{nu}"
+                rows.append({"path": path, "mu": 0.5, "count": L * L, "size": f"{L}x{L}",
+                             "seed": s, "nu": float(nu), "Z": 0.0 if nu < jump else 3.4,
+                             "N": 0.0, "G": 0.0})
+                bands[path] = {"bottom": nu - B, "top": nu - B, "interior": nu + 4 * B / L}
+    res = finite_size(rows, {}, bands)[0.5]
+    for L, e in res["sizes"].items():
+        # the interior nu of the two points around the jump, by construction
+        assert abs(e["bulk_jump_mean"] - NU_INF) <= 0.5 * STEP + 1e-12, (L, e)
+        assert abs(e["seed_jump_mean"] - (NU_INF - 4 * B / L)) <= 0.5 * STEP + 1e-12
+    # the size dependence between L = 24 and 96 that each extrapolation carries: the
+    # grid's resolution for the interior, the wall share 4 B (1/24 - 1/96) for nominal nu
+    span = 1 / 24 - 1 / 96
+    ext = res["extrapolation"]
+    assert abs(ext["bulk"]["c"]) * span <= STEP
+    assert ext["seeds"]["c"] * span > 3 * STEP
+    assert abs(ext["bulk"]["nu_inf"] - NU_INF) <= STEP
+    assert abs(ext["seeds"]["nu_inf"] - NU_INF) <= STEP
+    m, sem, per = bulk_jumps(rows[:0], bands)
+    assert np.isnan(m) and per == {}
+
+
+def test_cfbc_by_size_pairs_layers_at_one_shear_rate():
+    """Runs of two sizes at one (mu, N, shear rate) are put side by side with the static
+    nu_c of their size; a size alone, or another shear rate, is left out."""
+    from mpigran.analysis.finite_size import cfbc_by_size
+    fs = {0.5: {"sizes": {24: {"seed_jump_mean": 0.81, "bulk_jump_mean": 0.819},
+                          48: {"seed_jump_mean": 0.812, "bulk_jump_mean": 0.818}}}}
+    t = [{"mu": 0.5, "N_applied": 1e-5, "gamma_dot": 4.2e-5, "count": 576, "I": 0.013,
+          "nu_mean": 0.808 + 0.001 * k} for k in range(3)]
+    t += [{"mu": 0.5, "N_applied": 1e-5, "gamma_dot": 4.1e-5, "count": 2304, "I": 0.012,
+           "nu_mean": 0.811}]
+    t += [{"mu": 0.5, "N_applied": 1e-5, "gamma_dot": 4.2e-4, "count": 576, "I": 0.13,
+           "nu_mean": 0.79}]
+    out = cfbc_by_size(t, fs)
+    assert [(r["L"], r["runs"]) for r in out] == [(24, 3), (48, 1)]
+    assert abs(out[0]["nu_mean"] - 0.809) < 1e-12 and abs(out[0]["nu_sem"] - 0.001 /
+                                                           np.sqrt(3)) < 1e-12
+    assert out[1]["static_nu_c"] == 0.812 and out[1]["static_bulk_nu_c"] == 0.818

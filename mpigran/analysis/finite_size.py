@@ -101,8 +101,10 @@ def extrapolate(L, nu_c, err=None, lam=None):
     s = None
     if err is not None:
         s = np.asarray(err, float)[ok]
-        s = np.where(np.isfinite(s) & (s > 0), s, np.nanmax(s[np.isfinite(s)])
-                     if np.isfinite(s).any() else 1e-3)
+        good = np.isfinite(s) & (s > 0)
+        # a size without its own error (one seed, or seeds that all agree) takes the
+        # largest of the others', or 1e-3
+        s = np.where(good, s, s[good].max() if good.any() else 1e-3)
     out = {"sizes": L.astype(int).tolist(), "nu_inf": float("nan"),
            "nu_inf_err": float("nan"), "c": float("nan"), "lambda": float("nan")}
     if L.size < 2:
@@ -143,10 +145,12 @@ def extrapolate(L, nu_c, err=None, lam=None):
     return out
 
 
-def finite_size(rows, fits):
+def finite_size(rows, fits, bands=None):
     """{mu: {"sizes": {L: size_entry}, "extrapolation": {form: extrapolate(...)}}} from
-    the static rows (``static_table``) and their fits (``static_fits``)."""
+    the static rows (``static_table``) and their fits (``static_fits``); with ``bands``
+    (``run_bands``) also the interior's jump (``bulk_jumps``) and its extrapolation."""
     out = {}
+    bands = bands or {}
     for mu in sorted({r["mu"] for r in rows}):
         sel = [r for r in rows if r["mu"] == mu]
         sizes = {}
@@ -154,12 +158,17 @@ def finite_size(rows, fits):
             here = [r for r in sel if side(r) == L]
             label = here[0]["size"]
             sizes[L] = size_entry(here, fits.get((mu, label)))
+            m, e, per = bulk_jumps(here, bands)
+            sizes[L].update(bulk_jump_mean=m, bulk_jump_sem=e,
+                            bulk_seed_jumps={s: list(v) for s, v in per.items()})
         ext = {}
         Ls = sorted(sizes)
-        for form, key in (("jump", "nu_c"), ("power", "nu_c"), ("seeds", None)):
-            if form == "seeds":
-                y = [sizes[L]["seed_jump_mean"] for L in Ls]
-                e = [sizes[L]["seed_jump_sem"] for L in Ls]
+        for form, key in (("jump", "nu_c"), ("power", "nu_c"), ("seeds", None),
+                          ("bulk", None)):
+            if form in ("seeds", "bulk"):
+                pre = "seed_jump" if form == "seeds" else "bulk_jump"
+                y = [sizes[L][f"{pre}_mean"] for L in Ls]
+                e = [sizes[L][f"{pre}_sem"] for L in Ls]
             else:
                 y = [sizes[L].get(form, {}).get(key, float("nan")) for L in Ls]
                 e = [sizes[L].get(form, {}).get("nu_c_boot", float("nan")) for L in Ls]
@@ -168,12 +177,12 @@ def finite_size(rows, fits):
     return out
 
 
-def wall_bands(runs):
-    """{(mu, L): (mean of the two wall bands' nu minus the interior's, interior nu, n)}
-    over the static points that carry band fractions (ledger points; run directories
-    with a final state)."""
+def run_bands(runs):
+    """{path: {"bottom", "top", "interior"}}: the solid fraction of the two wall bands
+    (two grains thick) and of the interior of every static point that has them (ledger
+    points; run directories with a final state)."""
     from ..ledger import band_fractions
-    acc = {}
+    out = {}
     for r in runs:
         if "static" not in r.kinds:
             continue
@@ -186,6 +195,18 @@ def wall_bands(runs):
             b = band_fractions(r.run.final["y"], r.run.final["radius"],
                                float(w["length"][0]), float(wy[side_ == 0].max()) + wr,
                                float(wy[side_ == 1].min()) - wr)
+        if b:
+            out[r.path] = b
+    return out
+
+
+def wall_bands(runs, bands=None):
+    """{(mu, L): (mean of the two wall bands' nu minus the interior's, interior nu, n)}
+    over the static points that carry band fractions (``run_bands``)."""
+    bands = run_bands(runs) if bands is None else bands
+    acc = {}
+    for r in runs:
+        b = bands.get(r.path)
         if not b:
             continue
         L = int(round(math.sqrt(r.count)))
@@ -193,6 +214,63 @@ def wall_bands(runs):
                                               b["interior"]))
     return {k: (float(np.mean([d for d, _ in v])), float(np.mean([i for _, i in v])), len(v))
             for k, v in acc.items()}
+
+
+def bulk_jumps(rows, bands):
+    """The jump in the interior's solid fraction: for each seed, the interior nu of the
+    two points that bracket its jump (``seed_jumps``), their midpoint; then the mean ±
+    sem over seeds. The bands next to the walls are looser than the interior (the rough
+    walls' bumps keep grains out) and make up 4 of the L rows, so the nominal nu_c
+    carries a wall share that shrinks as 1/L; the interior's does not. Returns (mean,
+    sem, {seed: (interior below, interior above)}) or nans."""
+    jumps = seed_jumps(rows)
+    by = {(r["seed"], round(r["nu"], 6)): bands.get(r.get("path"), {}).get("interior")
+          for r in rows}
+    per = {}
+    for seed, (a, b) in jumps.items():
+        if not (np.isfinite(a) and np.isfinite(b)):
+            continue
+        ia, ib = by.get((seed, round(a, 6))), by.get((seed, round(b, 6)))
+        if ia is not None and ib is not None:
+            per[int(seed)] = (float(ia), float(ib))
+    mids = np.array([0.5 * (a + b) for a, b in per.values()])
+    if not mids.size:
+        return float("nan"), float("nan"), per
+    sem = float(mids.std(ddof=1) / math.sqrt(mids.size)) if mids.size >= 2 else float("nan")
+    return float(mids.mean()), sem, per
+
+
+def cfbc_by_size(cfm, fs):
+    """CFBC layers of several sizes at one shear rate and N (a larger layer is sheared at
+    the 24x24 layer's v / h, so I matches): per (mu, N, shear rate to 10%, L) the mean
+    ± sem over seeds of <nu> and I, beside the static nu_c(L) of that mu (the seeds'
+    jumps, nominal and interior). Only groups that hold two sizes or more."""
+    groups = {}
+    for t in cfm:
+        g = t.get("gamma_dot", float("nan"))
+        if not (np.isfinite(g) and g > 0 and np.isfinite(t.get("nu_mean", np.nan))):
+            continue
+        key = (t["mu"], float(t["N_applied"]), round(math.log10(g) * 20))
+        groups.setdefault(key, []).append(t)
+    out = []
+    for (mu, N, _), ts in sorted(groups.items()):
+        sizes = sorted({int(round(math.sqrt(t["count"]))) for t in ts})
+        if len(sizes) < 2:
+            continue
+        st = fs.get(mu, {}).get("sizes", {})
+        for L in sizes:
+            here = [t for t in ts if int(round(math.sqrt(t["count"]))) == L]
+            nu = np.array([t["nu_mean"] for t in here], float)
+            s = st.get(L, {})
+            out.append({"mu": mu, "N": N, "L": L, "runs": len(here),
+                        "gamma_dot": float(np.mean([t["gamma_dot"] for t in here])),
+                        "I": float(np.mean([t["I"] for t in here])),
+                        "nu_mean": float(nu.mean()),
+                        "nu_sem": (float(nu.std(ddof=1) / math.sqrt(nu.size))
+                                   if nu.size >= 2 else float("nan")),
+                        "static_nu_c": s.get("seed_jump_mean", float("nan")),
+                        "static_bulk_nu_c": s.get("bulk_jump_mean", float("nan"))})
+    return out
 
 
 def fig_finite_size(fs, out_dir):
@@ -204,28 +282,31 @@ def fig_finite_size(fs, out_dir):
         return None
     fig = _new_figure(11, 4.2, layout="constrained")
     ax, aw = fig.subplots(1, 2)
-    marks = {"jump": "o", "power": "s", "seeds": "^"}
+    marks = {"jump": "o", "power": "s", "seeds": "^", "bulk": "D"}
     for mu in mus:
         e = fs[mu]
         Ls = np.array(sorted(e["sizes"]), float)
         col = _mu_color(mu)
         for form, m in marks.items():
-            if form == "seeds":
-                y = [e["sizes"][L]["seed_jump_mean"] for L in Ls.astype(int)]
-                err = [e["sizes"][L]["seed_jump_sem"] for L in Ls.astype(int)]
+            if form in ("seeds", "bulk"):
+                pre = "seed_jump" if form == "seeds" else "bulk_jump"
+                y = [e["sizes"][L].get(f"{pre}_mean", np.nan) for L in Ls.astype(int)]
+                err = [e["sizes"][L].get(f"{pre}_sem", np.nan) for L in Ls.astype(int)]
+                if not np.isfinite(y).any():
+                    continue
             else:
                 y = [e["sizes"][L].get(form, {}).get("nu_c", np.nan) for L in Ls.astype(int)]
                 err = [e["sizes"][L].get(form, {}).get("nu_c_boot", np.nan)
                        for L in Ls.astype(int)]
             ax.errorbar(1.0 / Ls, y, yerr=np.nan_to_num(err), fmt=m, color=col,
                         mfc="none" if form != "jump" else col, capsize=2,
-                        label=f"mu = {mu:g}, {form}")
-            ex = e["extrapolation"][form]
+                        label=f"mu = {mu:g}, {form if form != 'bulk' else 'interior'}")
+            ex = e["extrapolation"].get(form, {"nu_inf": np.nan})
             if np.isfinite(ex["nu_inf"]):
                 x = np.linspace(0, 1.0 / Ls.min(), 50)
                 lam = ex["lambda"] if np.isfinite(ex["lambda"]) else 1.0
                 ax.plot(x, ex["nu_inf"] - ex["c"] * x ** (1.0 / lam), color=col, lw=0.8,
-                        ls="-" if form == "seeds" else ":")
+                        ls={"seeds": "-", "bulk": "--"}.get(form, ":"))
         widths = [e["sizes"][L]["width"] for L in Ls.astype(int)]
         aw.plot(Ls, widths, "o-", color=col, label=f"mu = {mu:g}")
     ax.set_xlabel("1 / L (grains per side)")
@@ -251,7 +332,9 @@ def finite_size_md(fs, bands):
           "pooled), the paper's power law nu_c, the mean ± sem of the seeds' own jumps "
           f"(largest nu with Z < {Z_RIGID:g} to the smallest with Z >= {Z_RIGID:g}) and "
           "their spread (the transition's width at that size); the wall bands (two "
-          "grains thick) against the interior.", ""]
+          "grains thick) against the interior, and the seeds' jumps in the interior's own "
+          "solid fraction (the interior nu of the two points around each seed's jump).",
+          ""]
     rows = []
     for mu, e in fs.items():
         for L, s in sorted(e["sizes"].items()):
@@ -263,10 +346,12 @@ def finite_size_md(fs, bands):
                          f(pw.get("nu_c")),
                          f"{f(s['seed_jump_mean'])} ± {f(s['seed_jump_sem'])}",
                          f(s["width"]), f"{f(db, 3)} ({nb})" if nb else "–",
-                         f(inner) if nb else "–"])
+                         f(inner) if nb else "–",
+                         f"{f(s.get('bulk_jump_mean'))} ± {f(s.get('bulk_jump_sem'))}"])
     md.append("| mu | L | points | seeds | jump nu_c (bracket) | power nu_c | seeds' jumps "
-              "| width | wall bands - interior (n) | interior nu |")
-    md.append("|" + "---|" * 10)
+              "| width | wall bands - interior (n) | interior nu (all points) "
+              "| seeds' jumps, interior nu |")
+    md.append("|" + "---|" * 11)
     md += ["| " + " | ".join(r) + " |" for r in rows]
     md += ["", "Extrapolation nu_c(L) = nu_c(inf) - c L^(-1/lambda) (lambda fitted with "
            "four sizes or more, else the middle of fits at lambda = 0.5, 1, 2, whose spread "
@@ -279,4 +364,22 @@ def finite_size_md(fs, bands):
                 ("bounded " + "–".join(f"{x:g}" for x in ex.get("lambda_range", [])))
             md.append(f"| {mu:g} | {form} | {', '.join(map(str, ex['sizes']))} | "
                       f"{f(ex['nu_inf'])} ± {f(ex['nu_inf_err'])} | {f(ex['c'], 3)} | {lam} |")
+    return md + [""]
+
+
+def cfbc_by_size_md(rows):
+    """Markdown of ``cfbc_by_size``."""
+    def f(x, nd=4):
+        return "–" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
+    md = ["## CFBC against size at one inertial number", "",
+          "Layers of several sizes at one shear rate (a larger layer at the 24x24 "
+          "layer's v / h, so I matches) and one N: steady <nu> (mean ± sem over seeds) "
+          "beside the static transition of the same size (the seeds' jumps, nominal and "
+          "in the interior's solid fraction).", "",
+          "| mu | N | L | runs | gamma_dot | I | <nu> | static nu_c(L) | static, interior |",
+          "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        md.append(f"| {r['mu']:g} | {r['N']:g} | {r['L']} | {r['runs']} | "
+                  f"{r['gamma_dot']:.3g} | {r['I']:.3g} | {f(r['nu_mean'])} ± "
+                  f"{f(r['nu_sem'])} | {f(r['static_nu_c'])} | {f(r['static_bulk_nu_c'])} |")
     return md + [""]

@@ -11,7 +11,8 @@ import numpy as np
 from .critical import (ETA_BAND, fit_summary, inertial_fits, lasting_note,
                        same_inertial_number, shear_measures, summary_rows)
 from .critical_figures import fig_gas_measures, fig_inertial, fig_islands
-from .finite_size import fig_finite_size, finite_size, finite_size_md, wall_bands
+from .finite_size import (cfbc_by_size, cfbc_by_size_md, fig_finite_size, finite_size,
+                          finite_size_md, run_bands, wall_bands)
 from .loading import PAPER, load_runs
 from .rheology import I_MAX, KAPPA_MIN
 from .shear import fig_cfbc, fig_cfbc_chains, fig_cvbc, fig_force_chains
@@ -98,13 +99,14 @@ def report(dirs, out_dir, n_boot=100):
         figures.append(p)
         md += ["## Fig. 2 — static packings", "", f"![fig2]({os.path.basename(p)})", ""]
         md += _static_md(rows, fits)
-    fsize = finite_size(rows, fits) if rows else {}
+    bands = run_bands(runs) if rows else {}
+    fsize = finite_size(rows, fits, bands) if rows else {}
     if any(len(e["sizes"]) >= 2 for e in fsize.values()):
         p = fig_finite_size(fsize, out)
         if p:
             figures.append(p)
             md += [f"![fig8]({os.path.basename(p)})", ""]
-        md += finite_size_md(fsize, wall_bands(runs))
+        md += finite_size_md(fsize, wall_bands(runs, bands))
 
     # ---- Fig 3
     cv = shear_table(runs, "shear_cvbc")
@@ -189,8 +191,12 @@ def report(dirs, out_dir, n_boot=100):
     ifits = inertial_fits(cfm, n_boot=n_boot) if cfm else {}
     if cfm or cvm:
         md += _critical_md(runs, cfm, cvm, ifits, fits, out, figures, notes)
+    by_size = cfbc_by_size(cfm, fsize) if cfm else []
+    if by_size:
+        md += cfbc_by_size_md(by_size)
     summary = {"cfbc": {"runs": summary_rows(cfm), "inertial_fit": fit_summary(ifits),
                         "same_I": same_inertial_number(cfm),
+                        "by_size": by_size,
                         "eta_band_over_shear_rate": list(ETA_BAND)},
                "cvbc": {"runs": summary_rows(cvm)},
                "static": {"finite_size": {f"{mu:g}": {"sizes": {str(L): v for L, v in

@@ -74,7 +74,7 @@ def shear_table(runs, kind):
         idx, res = r.result(kind)
         st = r.stage(idx)
         row = {"path": r.path, "name": r.name, "mu": r.mu, "size": r.size_label,
-               "seed": r.seed, "velocity": float(res.get("velocity", st.get("velocity",
+               "count": r.count, "seed": r.seed, "velocity": float(res.get("velocity", st.get("velocity",
                                                                              np.nan))),
                "N_applied": float(st.get("normal_stress", np.nan)),
                "steps": int(res.get("steps", 0))}
