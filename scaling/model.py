@@ -3,12 +3,16 @@
 Per step, on each of P strips of a box of length L (grains per unit area rho; halo =
 cutoff + skin = 2 r_max + 2 skin; g = 2 halo L rho ghosts per rank):
 
-    T(P) = t_g (N/P + g/4) (1 + b) + t_h g + t_s + 2 t_r (log2 P - 1)
+    T(P) = t_g (N/P + g/4) (1 + a) (1 + b) + t_h g + t_s + 2 t_r (log2 P - 1)
 
 fitted to one- and two-rank measurements of a large and a small state:
 - t_g: compute and rebuilds per owned grain-step, 1 / (one-rank rate of the large state);
 - g/4: the pairs with a ghost are computed on both ranks (about half of the halo lies
   within a cutoff of the edge, each with about half its pairs across);
+- a: what a grain-step costs more on several ranks than on one beyond its ghosts: the
+  two-rank large state's compute and rebuild time over t_g (N/2 + g/4), minus one (a
+  rank's rebuild migrates grains, chooses ghosts and carries histories through a hash
+  table, which one rank does not; and two ranks share the memory bandwidth);
 - b: load imbalance, the reduce share (waiting included) of a two-rank step of the
   large state;
 - t_h: halo refresh per ghost and step (halo µs / ghosts, large state, two ranks);
@@ -47,8 +51,8 @@ def step_us(p, n, length, rho, hw, prm):
     # the stages of the reductions beyond the two-rank one that t_s measured
     stages = 2.0 * prm["t_r"] * (math.log2(p) - 1.0) if p > 2 else 0.0
     fixed = prm["t_s"] if p > 1 else 0.0
-    return (prm["t_g"] * (n / p + g / 4.0) * (1.0 + (prm["b"] if p > 1 else 0.0))
-            + prm["t_h"] * g + fixed + stages)
+    multi = (1.0 + prm.get("a", 0.0)) * (1.0 + prm["b"]) if p > 1 else 1.0
+    return prm["t_g"] * (n / p + g / 4.0) * multi + prm["t_h"] * g + fixed + stages
 
 
 def efficiency(p, n, length, rho, hw, prm):
@@ -64,7 +68,10 @@ def fit(results, large, small):
     one, two, small2 = pick(large, 1), pick(large, 2), pick(small, 2)
     us2 = two["us_per_step"]
     total2 = 1e6 * two["seconds"] / two["steps"]
-    return {"t_g": 1e6 / one["particle_steps_per_s"],
+    t_g = 1e6 / one["particle_steps_per_s"]
+    owned = two["grains"] / 2.0 + two["ghosts_per_rank"] / 4.0
+    return {"t_g": t_g,
+            "a": (us2["compute"] + us2["rebuild"]) / (t_g * owned) - 1.0,
             "b": us2["reduce"] / total2,
             "t_h": us2["halo"] / two["ghosts_per_rank"],
             "t_s": small2["us_per_step"]["reduce"],
@@ -85,8 +92,8 @@ def main():
     with open(a.strong_json) as f:
         results = json.load(f)
     prm = fit(results, a.large, a.small)
-    lines = [f"Fitted: t_g = {prm['t_g'] * 1e3:.1f} ns per owned grain-step, b = "
-             f"{prm['b']:.3f}, t_h = {prm['t_h'] * 1e3:.1f} ns per ghost-step, t_s = "
+    lines = [f"Fitted: t_g = {prm['t_g'] * 1e3:.1f} ns per owned grain-step, a = "
+             f"{prm['a']:.3f}, b = {prm['b']:.3f}, t_h = {prm['t_h'] * 1e3:.1f} ns per ghost-step, t_s = "
              f"{prm['t_s']:.1f} µs per step, t_r = {prm['t_r']:g} µs (assumed), "
              f"rho = {prm['rho']:.3f} grains per unit area.\n"]
     base = {r["state"]: r["particle_steps_per_s"] for r in results if r["ranks"] == 1}
