@@ -321,10 +321,13 @@ def fig_finite_size(fs, out_dir):
     return _save(fig, out_dir / "fig8_finite_size.png")
 
 
+def _f(x, nd=4):
+    return "–" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
+
+
 def finite_size_md(fs, bands):
     """Markdown of the finite-size analysis."""
-    def f(x, nd=4):
-        return "–" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
+    f = _f
     md = ["## Finite size: nu_c(L)", "",
           "Per size L (grains per side), read from Z after the step strain (Z_step: a "
           "relaxation ended by the KE test leaves vanishing contacts in loose packings, "
@@ -369,8 +372,7 @@ def finite_size_md(fs, bands):
 
 def cfbc_by_size_md(rows):
     """Markdown of ``cfbc_by_size``."""
-    def f(x, nd=4):
-        return "–" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
+    f = _f
     md = ["## CFBC against size at one inertial number", "",
           "Layers of several sizes at one shear rate (a larger layer at the 24x24 "
           "layer's v / h, so I matches) and one N: steady <nu> (mean ± sem over seeds) "

@@ -42,6 +42,14 @@ N_EXT = 5
 
 
 @njit(cache=True, inline="always")
+def _extend(x0, x1, y0, y1, m2, ddx, ddy):
+    """The running extremes of the displacements, extended by (ddx, ddy)."""
+    d2 = ddx * ddx + ddy * ddy
+    return (ddx if ddx > x0 else x0, -ddx if -ddx > x1 else x1,
+            ddy if ddy > y0 else y0, -ddy if -ddy > y1 else y1, d2 if d2 > m2 else m2)
+
+
+@njit(cache=True, inline="always")
 def _store_extremes(ext, x0, x1, y0, y1, m2):
     ext[0] = x0
     ext[1] = x1
@@ -160,12 +168,7 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None, ext=None):
             vx = vx + h * fx * im
             vy = vy + h * fy * im
             ddx, ddy = _drift(G, C, i, vx, vy, dt, L)
-            x0 = ddx if ddx > x0 else x0
-            x1 = -ddx if -ddx > x1 else x1
-            y0 = ddy if ddy > y0 else y0
-            y1 = -ddy if -ddy > y1 else y1
-            d2 = ddx * ddx + ddy * ddy
-            m2 = d2 if d2 > m2 else m2
+            x0, x1, y0, y1, m2 = _extend(x0, x1, y0, y1, m2, ddx, ddy)
             if frictional:
                 w = w + h * tq * ii
             F[i, FX] = 0.0
@@ -200,12 +203,7 @@ def open_step(G, F, C, n_own, prm, frictional, ext):
         if frictional:
             G[i, W] = G[i, W] + h * F[i, TQ] * G[i, II]
         ddx, ddy = _drift(G, C, i, vx, vy, dt, L)
-        x0 = ddx if ddx > x0 else x0
-        x1 = -ddx if -ddx > x1 else x1
-        y0 = ddy if ddy > y0 else y0
-        y1 = -ddy if -ddy > y1 else y1
-        d2 = ddx * ddx + ddy * ddy
-        m2 = d2 if d2 > m2 else m2
+        x0, x1, y0, y1, m2 = _extend(x0, x1, y0, y1, m2, ddx, ddy)
     _store_extremes(ext, x0, x1, y0, y1, m2)
 
 
