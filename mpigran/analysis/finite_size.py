@@ -125,12 +125,17 @@ def extrapolate(L, nu_c, err=None, lam=None):
     if L.size >= 4 and lam is None:
         try:
             p0 = [y.max() + 0.01, 0.1, 1.0]
+            lo, hi = [0.0, -10.0, 0.1], [1.0, 10.0, 5.0]
             p, cov = scipy.optimize.curve_fit(_model, L, y, p0=p0, sigma=s,
-                                              absolute_sigma=s is not None,
-                                              bounds=([0.0, -10.0, 0.1], [1.0, 10.0, 5.0]))
-            out.update(nu_inf=float(p[0]), nu_inf_err=float(math.sqrt(max(cov[0, 0], 0.0))),
-                       c=float(p[1]), **{"lambda": float(1.0 / p[2])})
-            return out
+                                              absolute_sigma=s is not None, bounds=(lo, hi))
+            err = float(math.sqrt(max(cov[0, 0], 0.0)))
+            # a fit that ends on a bound of 1/lambda, or whose nu_inf is not pinned
+            # (data flat or not monotonic in L), says nothing of lambda: bound it instead
+            on_bound = not (lo[2] * 1.01 < p[2] < hi[2] / 1.01)
+            if not on_bound and np.isfinite(err) and err < 0.01:
+                out.update(nu_inf=float(p[0]), nu_inf_err=err, c=float(p[1]),
+                           **{"lambda": float(1.0 / p[2])})
+                return out
         except (RuntimeError, ValueError):
             pass
     lams = [lam] if lam is not None else [0.5, 1.0, 2.0]
