@@ -73,15 +73,14 @@ def main():
     for d in pts:
         groups.setdefault((d["n_side"], d["mu"]), []).append(d)
     rows = []
-    per_size = {}
+    near = {}
     for (L, mu), ds in sorted(groups.items()):
         steps = [d["steps"] for d in ds]
         wall = [d["wall_s"] for d in ds]
         rate = [L * L * d["steps"] / d["wall_s"] for d in ds]
         ranks = sorted({d["ranks"] for d in ds})
         cpus = sorted({d.get("cpu", "?") for d in ds})
-        nj = near_jump(ds)
-        per_size.setdefault(L, []).extend(nj)
+        nj = near[(L, mu)] = near_jump(ds)
         rows.append([f"{L}x{L}", L * L, f"{mu:g}", len(ds), "/".join(map(str, ranks)),
                      f"{statistics.median(steps) / 1e3:.0f}k", f"{max(steps) / 1e3:.0f}k",
                      f"{statistics.median(d['steps'] for d in nj) / 1e3:.0f}k",
@@ -92,53 +91,55 @@ def main():
              md_table(["size", "grains", "μ", "points", "ranks", "steps (median)",
                        "steps (slowest)", "steps near the jump", "wall s (median)",
                        "wall s (slowest)", "M grain-steps/s (median)", "CPU"], rows)]
-    sizes = sorted(per_size)
-    if len(sizes) < 2:
-        write("\n".join(lines), a.out)
-        return
-    xs = [math.log(L) for L in sizes]
-    ys = [math.log(statistics.median(d["steps"] for d in per_size[L])) for L in sizes]
-    n = len(xs)
-    mx, my = sum(xs) / n, sum(ys) / n
-    z = (sum((x - mx) * (y - my) for x, y in zip(xs, ys))
-         / sum((x - mx) ** 2 for x in xs))
-    c = math.exp(my - z * mx)
-    lines.append(f"\nSteps near the jump against L: steps ≈ {c:.3g} L^{z:.2f} (least squares "
-                 f"in log-log over L = {', '.join(map(str, sizes))}).\n")
     with open(a.strong) as f:
         prm = model.fit(json.load(f), "c316", "c100")
     hw = model.halo(PAPER_RMAX, prm["skin"])
-    # the static runs' own rate at the largest measured size, on its ranks
-    Lm = sizes[-1]
-    big = per_size[Lm]
+    # the static runs' own rate at the largest size measured on several ranks
+    multi = [d for d in pts if d["ranks"] > 1] or pts
+    Lm = max(d["n_side"] for d in multi)
+    big = [d for d in multi if d["n_side"] == Lm]
     p_meas = statistics.median(d["ranks"] for d in big)
     us_meas = statistics.median(1e6 * d["wall_s"] / d["steps"] for d in big)
-    rho = statistics.median(Lm * Lm / (d["scene_box_area"] if "scene_box_area" in d else
-                                        box_area(d)) for d in big)
+    rho = statistics.median(Lm * Lm / box_area(d) for d in big)
     length_m = math.sqrt(Lm * Lm / rho)
     k = us_meas / model.step_us(p_meas, Lm * Lm, length_m, rho, hw, prm)
-    lines.append(f"Model calibrated to the {Lm}x{Lm} points ({p_meas} rank(s), "
-                 f"{us_meas:.0f} µs a step measured, start-up included): factor {k:.2f} "
-                 f"on the bench-fitted step time; ρ = {rho:.3f} grains per unit area, "
-                 f"halo {hw:.1f} (the paper's radii).\n")
-    proj = []
-    for L, plist in TARGETS.items():
-        N = L * L
-        length = math.sqrt(N / rho)
-        steps = c * L ** z
-        for p in (1,) + plist:
-            w = length / p
-            if p > 1 and w < hw:
-                proj.append([f"{L}x{L}", N, p, f"{steps / 1e6:.2f}M", "refused", "", ""])
-                continue
-            us = k * model.step_us(p, N, length, rho, hw, prm)
-            hours = us * 1e-6 * steps / 3600
-            eff = model.efficiency(p, N, length, rho, hw, prm)
-            proj.append([f"{L}x{L}", N, p, f"{steps / 1e6:.2f}M",
-                         f"{w:.0f}" if p > 1 else "–", f"{eff:.2f}",
-                         f"{hours:.2f} h ({hours * p:.1f} core-h)"])
-    lines.append(md_table(["size", "grains", "ranks", "steps", "strip width",
-                           "model efficiency", "wall time per point"], proj))
+    lines.append(f"\nModel (`scaling/model.py` fitted to `{os.path.relpath(a.strong)}`) "
+                 f"calibrated to the {Lm}x{Lm} points ({p_meas:g} ranks, {us_meas:.0f} µs a "
+                 f"step measured, start-up and output included): factor {k:.2f} on the "
+                 f"bench-fitted step time; ρ = {rho:.3f} grains per unit area, halo "
+                 f"{hw:.1f} (the paper's radii).\n")
+    for mu in sorted({m for _, m in groups}):
+        sizes = sorted(L for L, m in groups if m == mu)
+        if len(sizes) < 2:
+            continue
+        xs = [math.log(L) for L in sizes]
+        ys = [math.log(statistics.median(d["steps"] for d in near[(L, mu)])) for L in sizes]
+        n = len(xs)
+        mx, my = sum(xs) / n, sum(ys) / n
+        z = (sum((x - mx) * (y - my) for x, y in zip(xs, ys))
+             / sum((x - mx) ** 2 for x in xs))
+        c = math.exp(my - z * mx)
+        lines.append(f"μ = {mu:g}: steps near the jump ≈ {c:.3g} L^{z:.2f} (least squares in "
+                     f"log-log over L = {', '.join(map(str, sizes))}).\n")
+        proj = []
+        for L, plist in TARGETS.items():
+            N = L * L
+            length = math.sqrt(N / rho)
+            steps = c * L ** z
+            for p in (1,) + plist:
+                w = length / p
+                if p > 1 and w < hw:
+                    proj.append([f"{L}x{L}", N, p, f"{steps / 1e6:.2f}M", "refused", "", ""])
+                    continue
+                us = k * model.step_us(p, N, length, rho, hw, prm)
+                hours = us * 1e-6 * steps / 3600
+                eff = model.efficiency(p, N, length, rho, hw, prm)
+                proj.append([f"{L}x{L}", N, p, f"{steps / 1e6:.2f}M",
+                             f"{w:.0f}" if p > 1 else "–", f"{eff:.2f}",
+                             f"{hours:.2f} h ({hours * p:.1f} core-h)"])
+        lines.append(md_table(["size", "grains", "ranks", "steps", "strip width",
+                               "model efficiency", "wall time per point"], proj))
+        lines.append("")
     write("\n".join(lines), a.out)
 
 
