@@ -6,8 +6,12 @@ on any number of ranks. An accumulator here holds Shewchuk's non-overlapping par
 added, so partials from several ranks can be concatenated and rounded once.
 
 Layout of an accumulator: a float64 array, ``acc[0]`` the number of partials, then the
-partials in increasing magnitude. Non-overlapping doubles number at most ~40, so
-``ACC_LEN`` leaves ample room.
+partials in increasing magnitude, and in the last slot the IEEE sum of the non-finite
+terms (0 while there is none). Non-overlapping finite doubles number at most ~40, so
+``ACC_LEN`` leaves ample room; a NaN or an infinity would make a partial of its own at
+every addition (x - x is NaN, never 0), so it goes to the last slot instead: NaN if any
+term is NaN or infinities of both signs came, else the infinity — the same whatever the
+order. (A run of NaN terms used to write past the accumulator.)
 """
 import numpy as np
 from numba import njit
@@ -27,6 +31,10 @@ def acc_clear(acc):
 
 @njit(cache=True, inline="always")
 def acc_add(acc, x):
+    if not (x - x == 0.0):
+        # NaN or infinite: their IEEE sum is order-independent
+        acc[ACC_LEN - 1] += x
+        return
     n = int(acc[0])
     i = 0
     for j in range(n):
@@ -47,11 +55,16 @@ def acc_add(acc, x):
 def acc_merge(acc, other):
     for j in range(int(other[0])):
         acc_add(acc, other[1 + j])
+    if other[ACC_LEN - 1] != 0.0:
+        acc_add(acc, other[ACC_LEN - 1])
 
 
 @njit(cache=True)
 def acc_value(acc):
-    """The correctly rounded (half-even) value of the exact sum, as math.fsum."""
+    """The correctly rounded (half-even) value of the exact sum, as math.fsum (NaN where
+    math.fsum would raise: infinities of both signs)."""
+    if acc[ACC_LEN - 1] != 0.0:
+        return acc[ACC_LEN - 1]
     n = int(acc[0])
     if n == 0:
         return 0.0
@@ -86,11 +99,16 @@ def exact_sum(a):
 
 @njit(cache=True)
 def exact_partials(a):
-    """Partials of the exact sum of ``a`` (to combine across ranks)."""
+    """Partials of the exact sum of ``a`` (to combine across ranks); the non-finite
+    part, if any, as one more."""
     acc = acc_new()
     for x in a:
         acc_add(acc, x)
-    return acc[1:1 + int(acc[0])].copy()
+    n = int(acc[0])
+    if acc[ACC_LEN - 1] != 0.0:
+        acc[1 + n] = acc[ACC_LEN - 1]
+        n += 1
+    return acc[1:1 + n].copy()
 
 
 # ---- a two-word fixed-point accumulator, for the wall forces summed every step -------
