@@ -99,8 +99,9 @@ def rebuild_needed(ext, Wst, skin, cap):
 def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None, ext=None):
     """Turn the accumulated contact forces into totals (contacts, then the background
     viscous force), close the step with a half kick and, if ``fused``, open the next
-    (half kick, drift, wrap). Returns the largest squared displacement since the last
-    build (0 unless fused). ``kick=False`` only forms the totals (the start of a run).
+    (half kick, drift, wrap), leaving the extremes of the displacements since the last
+    build in ``ext`` (a fused pass needs it; they are -inf unless fused). ``kick=False``
+    only forms the totals (the start of a run).
 
     The closing kick books the audit's dashpot and viscous losses as the work of those
     forces over the step, -F . v dt with the closing velocity v^(n+1): the forces see the
@@ -222,12 +223,11 @@ def _wall_accel(Wst, side, L):
 
 @njit(cache=True, error_model="numpy")
 def walls_open(Wst, prm):
-    """Half kick and drift of both walls; returns the larger squared wall displacement
-    since the last build."""
+    """Half kick and drift of both walls (their displacement since the last build is
+    read by ``rebuild_needed``)."""
     h = 0.5 * prm[P_DT]
     dt = prm[P_DT]
     L = prm[P_L]
-    dmax = 0.0
     for side in range(Wst.shape[0]):
         ax, ay = _wall_accel(Wst, side, L)
         Wst[side, WVX] = Wst[side, WVX] + h * ax
@@ -237,12 +237,6 @@ def walls_open(Wst, prm):
                                         + Wst[side, WFY] * Wst[side, WVY])
         Wst[side, WOFF] = Wst[side, WOFF] + dt * Wst[side, WVX]
         Wst[side, WY] = Wst[side, WY] + dt * Wst[side, WVY]
-        ddx = Wst[side, WOFF] - Wst[side, WOFFREF]
-        ddy = Wst[side, WY] - Wst[side, WYREF]
-        d2 = ddx * ddx + ddy * ddy
-        if d2 > dmax:
-            dmax = d2
-    return dmax
 
 
 @njit(cache=True, error_model="numpy")

@@ -3,13 +3,12 @@
 A multi-rank run calls the same kernels one step at a time with the halo exchange and
 the global wall-force reduction in between (``domain.py``); the arithmetic is the same.
 """
+import numpy as np
 from numba import njit
 
 from .layout import WFX, WFY, P_DT, P_SKIN, P_CELL
 from .contact import clear_forces, pair_forces_frictional, pair_forces_frictionless, wall_forces
 from .exact import fix_value
-import numpy as np
-
 from .integrate import (close_step, open_step, walls_open, walls_close, rebuild_needed,
                         N_EXT)
 
