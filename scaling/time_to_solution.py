@@ -144,23 +144,10 @@ def main():
 
 
 def box_area(d):
-    """l x h of a static point at its target solid fraction (h = l at the end of the
-    compaction): the grains' area over nu, from the scene's radii."""
-    import tomllib
-    sc = tomllib.loads(d["scene"])
-    nu = d["nu"]
-    g = sc.get("grains", {})
-    rm, sd = g.get("radius_mean", 0.5), g.get("radius_std", 0.25)
-    lo, hi = g.get("radius_min", 0.1), g.get("radius_max", 0.9)
-    # second moment of the Gaussian cut to [lo, hi], by quadrature
-    n = 2000
-    num = den = 0.0
-    for i in range(n):
-        r = lo + (hi - lo) * (i + 0.5) / n
-        wgt = math.exp(-0.5 * ((r - rm) / sd) ** 2)
-        num += wgt * r * r
-        den += wgt
-    return d["n_side"] ** 2 * math.pi * (num / den) / nu
+    """l x h of a static point: the compaction ends when h = l (SPEC §2), so the area is
+    the square of the height its results record."""
+    h = d["results"]["0_compact"]["h"]
+    return h * h
 
 
 if __name__ == "__main__":
