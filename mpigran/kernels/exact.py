@@ -27,6 +27,7 @@ def acc_new():
 @njit(cache=True)
 def acc_clear(acc):
     acc[0] = 0.0
+    acc[ACC_LEN - 1] = 0.0
 
 
 @njit(cache=True, inline="always")
