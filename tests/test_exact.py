@@ -7,9 +7,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mpigran.kernels.exact import ACC_LEN, acc_add, exact_partials, exact_sum
+from mpigran.kernels.exact import _accumulate, exact_partials, exact_sum
 
-finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+# magnitudes up to 1e300: 60 of them never take a running sum out of the doubles (an
+# intermediate overflow near 1.8e308 is outside the contract, as math.fsum raises there)
+finite = st.floats(min_value=-1e300, max_value=1e300, allow_nan=False,
+                   allow_infinity=False, width=64)
 
 
 @settings(max_examples=300, deadline=None)
@@ -50,13 +53,36 @@ def test_non_finite_terms(terms, expect):
         assert (np.isnan(got) if expect == "nan" else got == expect), (order, got)
 
 
-def test_many_non_finite_terms_stay_inside_the_accumulator():
-    """Each NaN used to become a partial of its own: 71 of them wrote past the
+def test_many_non_finite_terms_take_no_partials():
+    """Each NaN used to become a partial of its own: 71 of them wrote past a fixed
     accumulator (a heap corruption in compiled code). Run in Python, where an index past
     the end raises."""
-    acc = np.zeros(ACC_LEN)
-    for x in [np.nan, np.inf, 1.0, -np.inf] * 500:
-        acc_add.py_func(acc, x)
-    assert acc[0] == 1 and acc[1] == 500.0 and np.isnan(acc[-1])
+    p, n, special = _accumulate.py_func(np.array([np.nan, np.inf, 1.0, -np.inf] * 500))
+    assert n == 1 and p[0] == 500.0 and np.isnan(special)
     assert np.isnan(exact_sum(np.full(10000, np.nan)))
     assert exact_sum(np.full(10000, np.inf)) == np.inf
+
+
+def _wide_terms(n, seed):
+    """Positive terms spread evenly over the binades 2^-1070..2^-80, as the kinetic
+    energies of damped rattlers are in a long relaxation."""
+    rng = np.random.default_rng(seed)
+    return (1.0 + rng.random(n)) * np.exp2(-rng.uniform(80.0, 1070.0, n))
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_terms_over_hundreds_of_binades_need_hundreds_of_partials(seed):
+    """In increasing order such terms keep hundreds of partials alive (each a few bits
+    wide), far more than the ~40 the double range allows at 53 bits each: the sum must
+    still be math.fsum's, in any order and split into 'ranks'. (A fixed accumulator of
+    72 returned one partial as the sum, then corrupted the heap.)"""
+    a = np.sort(_wide_terms(3000, seed))
+    ref = math.fsum(a)
+    p, n, _ = _accumulate.py_func(a)          # Python indexing: no write past the end
+    assert n > 72
+    assert exact_sum(a) == ref
+    assert exact_sum(a[::-1]) == ref
+    chunks = np.array_split(a, 7)
+    assert exact_sum(np.concatenate([exact_partials(c) for c in chunks])) == ref
+    merged = np.concatenate([exact_partials(c) for c in chunks[::-1]])
+    assert exact_sum(merged) == ref

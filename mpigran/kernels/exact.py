@@ -1,87 +1,80 @@
 """Correctly rounded sums, independent of summation order.
 
 Every global float sum that feeds the dynamics or the output must give the same bits
-on any number of ranks. An accumulator here holds Shewchuk's non-overlapping partials
-(the algorithm of CPython's ``math.fsum``): their exact sum is the exact sum of all terms
+on any number of ranks. A sum here keeps Shewchuk's non-overlapping partials (the
+algorithm of CPython's ``math.fsum``): their exact sum is the exact sum of all terms
 added, so partials from several ranks can be concatenated and rounded once.
 
-Layout of an accumulator: a float64 array, ``acc[0]`` the number of partials, then the
-partials in increasing magnitude, and in the last slot the IEEE sum of the non-finite
-terms (0 while there is none). Non-overlapping finite doubles number at most ~40, so
-``ACC_LEN`` leaves ample room; a NaN or an infinity would make a partial of its own at
-every addition (x - x is NaN, never 0), so it goes to the last slot instead: NaN if any
-term is NaN or infinities of both signs came, else the infinity — the same whatever the
-order. (A run of NaN terms used to write past the accumulator.)
+How many partials a sum needs is not bounded by the ~40 the double range would allow
+at 53 bits each: a partial can be a few bits wide, and terms spread over hundreds of
+binades make hundreds of them (the kinetic energies of a relaxed 192x192 packing, where
+damped rattlers reach 1e-270, needed 71 in storage order and 247 in increasing order).
+So the partials live in an array that doubles when full, as CPython's list does. A
+fixed array of 72 wrote past its end there: wrong sums, then a heap corruption.
+
+NaN and infinite terms are summed apart, in IEEE arithmetic (order-independent: NaN if
+any term is NaN or infinities of both signs came, else the infinity); a NaN would
+otherwise make a partial of its own at every addition (x - x is NaN, never 0). Finite
+terms whose running partial sums leave the doubles (|sum| near 1.8e308, where
+math.fsum raises) are outside the contract.
 """
 import numpy as np
 from numba import njit
 
-ACC_LEN = 72
+_START = 64
 
 
 @njit(cache=True)
-def acc_new():
-    return np.zeros(ACC_LEN)
+def _accumulate(a):
+    """(partials in increasing magnitude, their number, IEEE sum of the non-finite
+    terms) of the terms ``a``."""
+    p = np.empty(_START)
+    n = 0
+    special = 0.0
+    for k in range(a.size):
+        x = a[k]
+        if not (x - x == 0.0):
+            special += x
+            continue
+        i = 0
+        for j in range(n):
+            y = p[j]
+            if abs(x) < abs(y):
+                x, y = y, x
+            hi = x + y
+            lo = y - (hi - x)
+            if lo != 0.0:
+                p[i] = lo
+                i += 1
+            x = hi
+        if i == p.size:
+            q = np.empty(2 * p.size)
+            q[:i] = p[:i]
+            p = q
+        p[i] = x
+        n = i + 1
+    return p, n, special
 
 
 @njit(cache=True)
-def acc_clear(acc):
-    acc[0] = 0.0
-    acc[ACC_LEN - 1] = 0.0
-
-
-@njit(cache=True, inline="always")
-def acc_add(acc, x):
-    if not (x - x == 0.0):
-        # NaN or infinite: their IEEE sum is order-independent
-        acc[ACC_LEN - 1] += x
-        return
-    n = int(acc[0])
-    i = 0
-    for j in range(n):
-        y = acc[1 + j]
-        if abs(x) < abs(y):
-            x, y = y, x
-        hi = x + y
-        lo = y - (hi - x)
-        if lo != 0.0:
-            acc[1 + i] = lo
-            i += 1
-        x = hi
-    acc[1 + i] = x
-    acc[0] = i + 1
-
-
-@njit(cache=True)
-def acc_merge(acc, other):
-    for j in range(int(other[0])):
-        acc_add(acc, other[1 + j])
-    if other[ACC_LEN - 1] != 0.0:
-        acc_add(acc, other[ACC_LEN - 1])
-
-
-@njit(cache=True)
-def acc_value(acc):
-    """The correctly rounded (half-even) value of the exact sum, as math.fsum (NaN where
-    math.fsum would raise: infinities of both signs)."""
-    if acc[ACC_LEN - 1] != 0.0:
-        return acc[ACC_LEN - 1]
-    n = int(acc[0])
+def _round(p, n):
+    """The correctly rounded (half-even) value of the exact sum of the partials
+    ``p[:n]``, as math.fsum."""
     if n == 0:
         return 0.0
     n -= 1
-    hi = acc[1 + n]
+    hi = p[n]
     lo = 0.0
     while n > 0:
         x = hi
         n -= 1
-        y = acc[1 + n]
+        y = p[n]
         hi = x + y
         yr = hi - x
         lo = y - yr
         if lo != 0.0:
             break
-    if n > 0 and ((lo < 0.0 and acc[n] < 0.0) or (lo > 0.0 and acc[n] > 0.0)):
+    if n > 0 and ((lo < 0.0 and p[n - 1] < 0.0) or (lo > 0.0 and p[n - 1] > 0.0)):
         y = lo * 2.0
         x = hi + y
         yr = x - hi
@@ -92,24 +85,23 @@ def acc_value(acc):
 
 @njit(cache=True)
 def exact_sum(a):
-    acc = acc_new()
-    for x in a:
-        acc_add(acc, x)
-    return acc_value(acc)
+    p, n, special = _accumulate(a)
+    if special != 0.0 or special != special:
+        return special
+    return _round(p, n)
 
 
 @njit(cache=True)
 def exact_partials(a):
     """Partials of the exact sum of ``a`` (to combine across ranks); the non-finite
     part, if any, as one more."""
-    acc = acc_new()
-    for x in a:
-        acc_add(acc, x)
-    n = int(acc[0])
-    if acc[ACC_LEN - 1] != 0.0:
-        acc[1 + n] = acc[ACC_LEN - 1]
-        n += 1
-    return acc[1:1 + n].copy()
+    p, n, special = _accumulate(a)
+    if special != 0.0 or special != special:
+        out = np.empty(n + 1)
+        out[:n] = p[:n]
+        out[n] = special
+        return out
+    return p[:n].copy()
 
 
 # ---- a two-word fixed-point accumulator, for the wall forces summed every step -------
