@@ -606,3 +606,14 @@ def test_points_on_two_ranks_through_the_launcher(tmp_path):
                   "--ranks", "2")
     lines = bad.stderr.strip().splitlines()
     assert bad.returncode == 2 and len(lines) == 1 and "exceed" in lines[0]
+
+
+def test_max_steps_caps_both_relaxations_and_enters_the_scene_hash():
+    """``--max-steps`` is part of the point's scene: both stages' caps in the resolved
+    scene, so a ledger point made under another cap is not taken as done."""
+    base = SWEEP.point(0.8, 0.0, 6, 1)
+    capped = SWEEP.point(0.8, 0.0, 6, 1, max_steps=1234567)
+    text = capped.scene_text()
+    assert text.count("max_steps = 1234567") == 2
+    assert "max_steps = 1234567" not in base.scene_text()
+    assert capped.name == base.name

@@ -14,6 +14,11 @@ default threshold. ``--ke-threshold E`` overrides the threshold of both relaxati
 (``stages.1`` and ``stages.2``) for explicit use, e.g. 1e-20, which this sweep needed while
 step_strain ended on kinetic energy alone (the residual shear stress of a relaxed
 frictionless packing at 1e-14, ~4e-7, exceeded the step's own G eps ~ 3e-7 at eps = 1e-5).
+
+``--max-steps N`` caps relax and each step-strain phase at N steps instead of the scene's
+500k (part of the point's scene, so of its ledger hash). Near the jump the relaxation
+grows faster than L (docs/RESULTS.md, "Larger systems"): the 192x192 and the frictionless
+96x96 points use 4000000.
 """
 import os
 import sys
@@ -39,19 +44,22 @@ REDUCED = {
 }
 
 
-def point(nu, mu, n_side, seed, ke_threshold=None):
-    """One static point; ``ke_threshold`` (None: the scene's) ends both relaxations."""
+def point(nu, mu, n_side, seed, ke_threshold=None, max_steps=None):
+    """One static point; ``ke_threshold`` (None: the scene's) ends both relaxations;
+    ``max_steps`` (None: the scene's 500k) caps each of them."""
     ke = [] if ke_threshold is None else [f"stages.1.ke_threshold={ke_threshold}",
                                           f"stages.2.ke_threshold={ke_threshold}"]
+    if max_steps is not None:
+        ke += [f"stages.1.max_steps={max_steps}", f"stages.2.max_steps={max_steps}"]
     return Point(name=f"n{n_side}_mu{fmt(mu)}_nu{nu_label(nu)}_s{seed}", scene=SCENE,
                  overrides=[f"grains.n_side={n_side}", f"grains.seed={seed}",
                             f"contact.mu={mu}", f"box.solid_fraction={nu}", *ke],
                  done="step_strain")
 
 
-def points(spec, ke_threshold=None):
+def points(spec, ke_threshold=None, max_steps=None):
     # big boxes first, so the pool does not end on one long run
-    return [point(nu, mu, n, s, ke_threshold) for n in sorted(spec["n_side"], reverse=True)
+    return [point(nu, mu, n, s, ke_threshold, max_steps) for n in sorted(spec["n_side"], reverse=True)
             for mu in spec["mu"] for nu in spec["nu"] for s in spec["seeds"]]
 
 
@@ -64,13 +72,17 @@ def main(argv=None):
     ap.add_argument("--ke-threshold", type=float, default=None,
                     help="kinetic energy per grain ending both relaxations (default: the "
                          "scene's)")
+    ap.add_argument("--max-steps", type=int, default=None,
+                    help="step cap of relax and of each step-strain phase (default: the "
+                         "scene's 500000, enough to 48x48 except frictionless packings "
+                         "just above the jump; 96x96 and 192x192 near the jump: 4000000)")
     args = ap.parse_args(argv)
     spec = dict(REDUCED if args.reduced else FULL)
     for key, val in (("nu", args.nu), ("mu", args.mu), ("n_side", args.n_side),
                      ("seeds", args.seeds)):
         if val:
             spec[key] = tuple(val)
-    return main_common(args, points(spec, args.ke_threshold))
+    return main_common(args, points(spec, args.ke_threshold, args.max_steps))
 
 
 if __name__ == "__main__":
