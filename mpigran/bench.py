@@ -73,5 +73,9 @@ def bench(scene, steps, warmup=50):
             per = {k: 1e6 * v / steps for k, v in slow.items() if k != "steps"}
             per["python"] = 1e6 * dt / steps - sum(per.values())
             out["us_per_step"] = {k: round(v, 2) for k, v in per.items()}
+            # every rank's split (the balance: compute differs where the work does)
+            out["us_per_step_ranks"] = [
+                {k: round(1e6 * v / steps, 2) for k, v in t.items() if k != "steps"}
+                for t in parts]
             out["rebuild_share"] = round(per["rebuild"] * steps / 1e6 / dt, 4)
     return out if w.root else None
