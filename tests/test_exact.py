@@ -33,6 +33,15 @@ def test_equals_fsum_in_any_order_and_split(terms, rnd, parts):
     assert exact_sum(merged) == ref
 
 
+def test_a_zero_sum_is_positive_zero_as_fsum():
+    """math.fsum keeps no zero partial: terms of -0.0 alone sum to +0.0, on any split."""
+    for terms in ([-0.0], [-0.0, -0.0], [1.5, -1.5], [-0.0, 0.0]):
+        a = np.array(terms)
+        for got in (exact_sum(a),
+                    exact_sum(np.concatenate([exact_partials(a[:1]), exact_partials(a[1:])]))):
+            assert got == 0.0 and math.copysign(1.0, got) == math.copysign(1.0, math.fsum(terms))
+
+
 def test_terms_spanning_the_whole_range():
     a = np.array([1e308, 1.0, -1e308, 1e-300, 5e-324, 2.0 ** -60, 1.0])
     assert exact_sum(a) == math.fsum(a) == 2.0 + 2.0 ** -60

@@ -47,12 +47,14 @@ def _accumulate(a):
                 p[i] = lo
                 i += 1
             x = hi
-        if i == p.size:
-            q = np.empty(2 * p.size)
-            q[:i] = p[:i]
-            p = q
-        p[i] = x
-        n = i + 1
+        n = i
+        if x != 0.0:
+            if i == p.size:
+                q = np.empty(2 * p.size)
+                q[:i] = p[:i]
+                p = q
+            p[i] = x
+            n = i + 1
     return p, n, special
 
 
