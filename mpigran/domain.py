@@ -142,6 +142,8 @@ class StripDomain:
         self.rank = world.rank
         self.L = float(length)
         self.halo = 2.0 * rmax + skin
+        self.rmax = float(rmax)
+        self.skin = float(skin)
         self.width = self.L / self.P
         if self.width < self.halo:
             best = max(1, int(self.L // self.halo))
@@ -250,13 +252,20 @@ class StripDomain:
         return np.concatenate(allk), np.concatenate(alls)
 
     def borders(self, e):
-        """Choose the ghosts: owned grains within one cutoff of a strip edge go to that
-        neighbour (once per neighbour, even when P = 2 makes both edges face it)."""
+        """Choose the ghosts: owned grains that can be listed with a grain across a strip
+        edge go to that neighbour (once per neighbour, even when P = 2 makes both edges
+        face it). A pair is listed when its reference positions are closer than
+        R_i + R_j + skin, so grain i is needed across an edge only within
+        R_i + R_max + skin of it, not within the whole cutoff 2 R_max + skin: with the
+        paper's radii (mean 0.5, max 0.9) a third of the old ghosts had no partner. The
+        pair list is the same."""
         g = e.grains
         n = g.n_own
         xr = g.C[:n, K.XREF]
-        near_lo = xr - self.lo < self.halo
-        near_hi = self.hi - xr < self.halo
+        # a margin far above rounding and far below a grain
+        reach = g.G[:n, K.R] + (self.rmax + self.skin + 1e-9 * (self.L + 1.0))
+        near_lo = xr - self.lo < reach
+        near_hi = self.hi - xr < reach
         sends = {r: np.zeros(n, bool) for r in self.neighbours}
         if self.left != self.rank:
             sends[self.left] |= near_lo
