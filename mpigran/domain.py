@@ -130,10 +130,11 @@ class StripDomain:
     """One strip of the periodic box per rank, along x.
 
     Rank r owns the grains whose position at the last neighbour-list build lies in
-    [r l/P, (r+1) l/P). Grains within one neighbour cutoff (2 R_max + skin) of a strip
-    edge are ghosts of the neighbour strip, chosen at each build and refreshed every step
-    at their owner's wrapped coordinates (the minimum image does the rest). Grains whose
-    build position left the strip migrate at the build with their shear histories.
+    [r l/P, (r+1) l/P). Grains within R_i + R_max + skin of a strip edge (the farthest
+    they can be listed with a grain across it) are ghosts of the neighbour strip,
+    chosen at each build and refreshed every step at their owner's wrapped coordinates
+    (the minimum image does the rest). Grains whose build position left the strip
+    migrate at the build with their shear histories.
     """
 
     def __init__(self, world, length, rmax, skin):

@@ -1,16 +1,18 @@
 """The strip performance model of docs/SCALING.md, fitted to `strong.py --json` output.
 
 Per step, on each of P strips of a box of length L (grains per unit area rho; halo =
-cutoff + skin = 2 r_max + 2 skin; g = 2 halo L rho ghosts per rank):
+cutoff + skin = 2 r_max + 2 skin, the band along each edge whose grains have partners
+across it, c = 2 halo L rho of them per rank; ghosts g = 2 (r_mean + r_max + skin) L rho
+per rank, the grains that can be listed with one across an edge, ``domain.borders``):
 
-    T(P) = t_g (N/P + g/4) (1 + a) (1 + b) + t_h g + t_s + 2 t_r (log2 P - 1)
+    T(P) = t_g (N/P + c/4) (1 + a) (1 + b) + t_h g + t_s + 2 t_r (log2 P - 1)
 
 fitted to one- and two-rank measurements of a large and a small state:
 - t_g: compute and rebuilds per owned grain-step, 1 / (one-rank rate of the large state);
-- g/4: the pairs with a ghost are computed on both ranks (about half of the halo lies
+- c/4: the pairs with a ghost are computed on both ranks (about half of the band lies
   within a cutoff of the edge, each with about half its pairs across);
 - a: what a grain-step costs more on several ranks than on one beyond its ghosts: the
-  two-rank large state's compute and rebuild time over t_g (N/2 + g/4), minus one (a
+  two-rank large state's compute and rebuild time over t_g (N/2 + c/4), minus one (a
   rank's rebuild migrates grains, chooses ghosts and carries histories through a hash
   table, which one rank does not; and two ranks share the memory bandwidth);
 - b: load imbalance, the reduce share (waiting included) of a two-rank step of the
@@ -42,21 +44,34 @@ SIZES = (10 ** 6, 10 ** 7, 10 ** 8)
 RANKS = (64, 128, 256, 512, 1024)
 
 
+R_MEAN = 0.5          # mean radius of the paper's grains and of the bench states'
+
+
 def halo(rmax, skin):
     return 2.0 * rmax + 2.0 * skin
 
 
-def step_us(p, n, length, rho, hw, prm):
-    g = 2.0 * hw * length * rho if p > 1 else 0.0
+def ghost_reach(rmax, skin, rmean=R_MEAN):
+    """How far from a strip edge a grain is sent as a ghost, on average."""
+    return rmean + rmax + skin
+
+
+def step_us(p, n, length, rho, hw, prm, gw=None):
+    """``hw``: the halo band (``halo``); ``gw``: the ghost reach (``ghost_reach``; by
+    default the bench states' skin and the band's r_max)."""
+    if gw is None:
+        gw = ghost_reach((hw - 2.0 * prm["skin"]) / 2.0, prm["skin"])
+    c = 2.0 * hw * length * rho if p > 1 else 0.0
+    g = 2.0 * gw * length * rho if p > 1 else 0.0
     # the stages of the reductions beyond the two-rank one that t_s measured
     stages = 2.0 * prm["t_r"] * (math.log2(p) - 1.0) if p > 2 else 0.0
     fixed = prm["t_s"] if p > 1 else 0.0
     multi = (1.0 + prm.get("a", 0.0)) * (1.0 + prm["b"]) if p > 1 else 1.0
-    return prm["t_g"] * (n / p + g / 4.0) * multi + prm["t_h"] * g + fixed + stages
+    return prm["t_g"] * (n / p + c / 4.0) * multi + prm["t_h"] * g + fixed + stages
 
 
-def efficiency(p, n, length, rho, hw, prm):
-    return prm["t_g"] * n / (p * step_us(p, n, length, rho, hw, prm))
+def efficiency(p, n, length, rho, hw, prm, gw=None):
+    return prm["t_g"] * n / (p * step_us(p, n, length, rho, hw, prm, gw))
 
 
 def fit(results, large, small):
@@ -69,7 +84,11 @@ def fit(results, large, small):
     us2 = two["us_per_step"]
     total2 = 1e6 * two["seconds"] / two["steps"]
     t_g = 1e6 / one["particle_steps_per_s"]
-    owned = two["grains"] / 2.0 + two["ghosts_per_rank"] / 4.0
+    # the cutoff band's grains along both edges of a strip (their pairs across are
+    # computed on both ranks)
+    band = 2.0 * halo(two["rmax"], two["skin"]) * two["height"] * (
+        one["grains"] / (one["length"] * one["height"]))
+    owned = two["grains"] / 2.0 + band / 4.0
     return {"t_g": t_g,
             "a": (us2["compute"] + us2["rebuild"]) / (t_g * owned) - 1.0,
             "b": us2["reduce"] / total2,
@@ -96,16 +115,19 @@ def main():
              f"{prm['a']:.3f}, b = {prm['b']:.3f}, t_h = {prm['t_h'] * 1e3:.1f} ns per ghost-step, t_s = "
              f"{prm['t_s']:.1f} µs per step, t_r = {prm['t_r']:g} µs (assumed), "
              f"rho = {prm['rho']:.3f} grains per unit area.\n"]
-    base = {r["state"]: r["particle_steps_per_s"] for r in results if r["ranks"] == 1}
+    # one-rank rates by state and tiling (strong.py names a tiled state like its source)
+    base = {(r["state"], r.get("tile", 1)): r["particle_steps_per_s"]
+            for r in results if r["ranks"] == 1}
     rows = []
     for r in results:
-        if r["ranks"] < 2 or r["state"] not in base:
+        key = (r["state"], r.get("tile", 1))
+        if r["ranks"] < 2 or key not in base:
             continue
         hw = halo(r["rmax"], r["skin"])
         n = r["grains"]
         model = efficiency(r["ranks"], n, r["length"], n / (r["length"] * r["height"]), hw,
-                           {**prm, "t_g": 1e6 / base[r["state"]]})
-        meas = r["particle_steps_per_s"] / (r["ranks"] * base[r["state"]])
+                           {**prm, "t_g": 1e6 / base[key]})
+        meas = r["particle_steps_per_s"] / (r["ranks"] * base[key])
         rows.append([r["state"], n, r["ranks"], f"{meas:.2f}", f"{model:.2f}"])
     lines.append("Measured against the model:\n")
     lines.append(md_table(["state", "grains", "ranks", "measured efficiency", "model"],
