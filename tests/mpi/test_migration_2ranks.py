@@ -541,3 +541,29 @@ def test_two_narrow_strips_scene_equals_serial(tmp_path_factory):
         verdict = (not bad, f"2 ranks differ from 1 in {bad}")
     ok, msg = w.bcast(verdict)
     assert ok, msg
+
+
+def test_ghosts_are_the_grains_within_their_reach_of_an_edge():
+    """A grain goes across a strip edge as a ghost only within R_i + R_max + skin of it,
+    the farthest it can be listed with a grain over there. S (R = 0.2) sits just inside
+    that reach of the edge x = 6 and B (R_max) just across it: their pair, closer than
+    R_S + R_B + skin, must be listed on both ranks exactly as serially. T (R = 0.2) lies
+    beyond its reach but within the whole cutoff 2 R_max + skin: it is no ghost."""
+    reach = 0.2 + RMAX + SKIN
+    rows = [
+        (1, 6.0 - reach + 1e-6, 5.0, 0.0, 0.0, 0.0, 0.2),     # S, rank 0
+        (2, 6.0 + 1e-7, 5.0, 0.0, 0.0, 0.0, RMAX),            # B, rank 1
+        (3, 6.0 - reach - 0.1, 8.0, 0.0, 0.0, 0.0, 0.2),      # T, rank 0
+        (4, 8.0, 2.0, 0.0, 0.0, 0.0, 0.5),
+    ]
+    ser, par = engines(rows, L12)
+    w = world()
+    g = par.grains
+    ghosts = set(int(i) for i in g.ids[g.n_own:g.n_tot])
+    listed = pair_s(par, 1, 2) is not None
+    every = w.comm.allgather((w.rank, sorted(ghosts), listed))
+    assert pair_s(ser, 1, 2) is not None, "the serial list must hold (S, B)"
+    agree(all(e[2] for e in every), f"(S, B) listed per rank: {every}")
+    on1 = [e for e in every if e[0] == 1][0][1]
+    agree(1 in on1 and 3 not in on1, f"rank 1's ghosts {on1}: S must be one, T not")
+    run_and_compare(ser, par, 20)
