@@ -554,16 +554,22 @@ def test_ghosts_are_the_grains_within_their_reach_of_an_edge():
         (1, 6.0 - reach + 1e-6, 5.0, 0.0, 0.0, 0.0, 0.2),     # S, rank 0
         (2, 6.0 + 1e-7, 5.0, 0.0, 0.0, 0.0, RMAX),            # B, rank 1
         (3, 6.0 - reach - 0.1, 8.0, 0.0, 0.0, 0.0, 0.2),      # T, rank 0
-        (4, 8.0, 2.0, 0.0, 0.0, 0.0, 0.5),
+        # the same across rank 1's lower edge
+        (5, 6.0 + reach - 1e-6, 3.0, 0.0, 0.0, 0.0, 0.2),     # S', rank 1
+        (6, 6.0 - 1e-7, 3.0, 0.0, 0.0, 0.0, RMAX),            # B', rank 0
+        (7, 6.0 + reach + 0.1, 10.0, 0.0, 0.0, 0.0, 0.2),     # T', rank 1
+        (4, 9.0, 7.0, 0.0, 0.0, 0.0, 0.5),
     ]
     ser, par = engines(rows, L12)
     w = world()
     g = par.grains
     ghosts = set(int(i) for i in g.ids[g.n_own:g.n_tot])
-    listed = pair_s(par, 1, 2) is not None
+    listed = (pair_s(par, 1, 2) is not None, pair_s(par, 5, 6) is not None)
     every = w.comm.allgather((w.rank, sorted(ghosts), listed))
-    assert pair_s(ser, 1, 2) is not None, "the serial list must hold (S, B)"
-    agree(all(e[2] for e in every), f"(S, B) listed per rank: {every}")
-    on1 = [e for e in every if e[0] == 1][0][1]
-    agree(1 in on1 and 3 not in on1, f"rank 1's ghosts {on1}: S must be one, T not")
+    assert pair_s(ser, 1, 2) is not None and pair_s(ser, 5, 6) is not None, \
+        "the serial list must hold (S, B) and (S', B')"
+    agree(all(all(e[2]) for e in every), f"(S, B), (S', B') listed per rank: {every}")
+    on = {e[0]: e[1] for e in every}
+    agree(1 in on[1] and 3 not in on[1], f"rank 1's ghosts {on[1]}: S must be one, T not")
+    agree(5 in on[0] and 7 not in on[0], f"rank 0's ghosts {on[0]}: S' must be one, T' not")
     run_and_compare(ser, par, 20)
