@@ -167,6 +167,7 @@ class StripDomain:
         self.timers = {"compute": 0.0, "halo": 0.0, "rebuild": 0.0, "reduce": 0.0,
                        "steps": 0}
         self.comm = world.comm
+        self._shm_init()
         self._wall_buf = np.zeros((self.P, 4, FIX_LEN), np.int64)
         # the step's one collective: wall accumulators and the displacement extremes
         self._nrow_ext = -(-N_EXT // FIX_LEN)
@@ -184,6 +185,88 @@ class StripDomain:
             # two strips: the strip and its halos would wrap onto themselves
             return 0.0, self.L, True
         return self.lo - self.halo, (self.hi - self.lo) + 2.0 * self.halo, False
+
+    # ---- the halo through shared memory (neighbours on this node) ----------------------
+    def _shm_init(self):
+        """Whether the every-step ghost refresh goes through shared memory: when every
+        neighbour runs on this node (``MPI_COMM_TYPE_SHARED``), each rank packs the rows
+        its neighbours need into a window of its own, which they copy from directly.
+        ``MPIGRAN_HALO=messages`` keeps point-to-point messages (as between nodes)."""
+        self._win = None
+        self._win_cap = 0
+        self._peer_views = {}
+        self.shm = False
+        if self.comm is None:           # a layout without a communicator (tests)
+            return
+        want = bool(self.neighbours) and os.environ.get("MPIGRAN_HALO", "") != "messages"
+        node = self.comm.Split_type(MPI.COMM_TYPE_SHARED)
+        local = False
+        if want:
+            mine = MPI.Group.Translate_ranks(self.comm.Get_group(), self.neighbours,
+                                             node.Get_group())
+            local = all(r != MPI.UNDEFINED for r in mine)
+        # every rank of the job takes the same path (the windows are collective)
+        if self.comm.allreduce(1 if local else 0, op=MPI.MIN) != 1:
+            node.Free()
+            return
+        self.shm = True
+        self._node = node
+        self._node_rank = dict(zip(self.neighbours, mine))
+
+    @staticmethod
+    def _slots_of(rank, P):
+        """The neighbours of ``rank`` in slot order (one slot per neighbour)."""
+        return sorted({(rank - 1) % P, (rank + 1) % P} - {rank})
+
+    def _shm_fit(self):
+        """(Re)allocate the windows, collectively, when a rank's sends outgrow them."""
+        need = max((idx.size for idx in self.send_idx.values()), default=0)
+        need = self.comm.allreduce(need, op=MPI.MAX)
+        if self._win is not None and need <= self._win_cap:
+            return
+        if self._win is not None:
+            self._win.Unlock_all()
+            self._win.Free()
+            self._win = None
+        cap = int(1.25 * need) + 64
+        nslot = len(self.neighbours)
+        nbytes = 2 * nslot * cap * _NFWD * 8
+        self._win = MPI.Win.Allocate_shared(nbytes, 8, comm=self._node)
+        self._win.Lock_all(MPI.MODE_NOCHECK)
+        self._win_cap = cap
+        buf, _ = self._win.Shared_query(self._node.Get_rank())
+        self._own_view = np.frombuffer(buf, np.float64).reshape(2, nslot, cap, _NFWD)
+        self._peer_views = {}
+        for r in self.neighbours:
+            rb, _ = self._win.Shared_query(self._node_rank[r])
+            ns = len(self._slots_of(r, self.P))
+            self._peer_views[r] = np.frombuffer(rb, np.float64).reshape(2, ns, cap, _NFWD)
+
+    def shm_pack(self, e, parity):
+        """Write the rows each neighbour needs into this rank's window (after the drift,
+        before the step's collective)."""
+        g = e.grains
+        for j, r in enumerate(self.neighbours):
+            idx = self.send_idx[r]
+            pack_rows(g.G, idx, _NFWD, self._own_view[parity, j, :idx.size])
+        self._win.Sync()
+
+    def shm_unpack(self, e, parity):
+        """Copy the ghosts' rows from the neighbours' windows (after the collective that
+        followed their packing)."""
+        g = e.grains
+        self._win.Sync()
+        for r in self.neighbours:
+            sl = self.recv_slices[r]
+            j = self._slots_of(r, self.P).index(self.rank)
+            unpack_rows(g.G, sl.start, _NFWD, self._peer_views[r][parity, j, :sl.stop - sl.start])
+
+    def free(self):
+        """Release the shared-memory windows (collective)."""
+        if self._win is not None:
+            self._win.Unlock_all()
+            self._win.Free()
+            self._win = None
 
     def select_owned(self, grains):
         """This rank's share of a full grain store (by reference position)."""
@@ -295,6 +378,8 @@ class StripDomain:
                           for r, sl in self.recv_slices.items()}
         self._fwd_send = {r: np.empty((self.send_idx[r].size, _NFWD))
                           for r in self.neighbours}
+        if self.shm:
+            self._shm_fit()
 
     def _exchange(self, out):
         """Send one object to each neighbour and receive one from each (pickled: only at
@@ -367,7 +452,10 @@ class StripDomain:
                 t2 = clock()
                 tm["rebuild"] += t2 - t1
             else:
-                self.forward(e)
+                if k == 0 or not self.shm:
+                    self.forward(e)
+                else:
+                    self.shm_unpack(e, e.step % 2)
                 t2 = clock()
                 tm["halo"] += t2 - t1
             # after a fused close_step the owned rows are cleared (not after a rebuild,
@@ -384,6 +472,12 @@ class StripDomain:
             if not last:
                 ext_send[:] = ext
             t3 = clock()
+            if not last and self.shm:
+                # the next step's ghost rows, read by the neighbours after this
+                # collective; two buffers by parity, so a write never meets a read
+                self.shm_pack(e, e.step % 2)
+            t3b = clock()
+            tm["halo"] += t3b - t3
             self.comm.Allgather(send, recv)
             fix_merge_ranks(recv[:, :nacc], w.state, K.WFX, K.WFY)
             t4 = clock()
@@ -394,5 +488,5 @@ class StripDomain:
                 need = rebuild_needed(allx.max(axis=0), w.state, skin, cap)
             t5 = clock()
             tm["compute"] += (t3 - t2) + (t5 - t4)
-            tm["reduce"] += t4 - t3
+            tm["reduce"] += t4 - t3b
         tm["steps"] += nsteps

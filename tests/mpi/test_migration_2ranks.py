@@ -573,3 +573,20 @@ def test_ghosts_are_the_grains_within_their_reach_of_an_edge():
     agree(1 in on[1] and 3 not in on[1], f"rank 1's ghosts {on[1]}: S must be one, T not")
     agree(5 in on[0] and 7 not in on[0], f"rank 0's ghosts {on[0]}: S' must be one, T' not")
     run_and_compare(ser, par, 20)
+
+
+def test_halo_through_shared_memory_on_one_node():
+    """Two ranks of one node refresh their ghosts through shared-memory windows (no halo
+    message); ``MPIGRAN_HALO=messages`` keeps messages. Either way the run equals the
+    serial one bit for bit. Advances of 25 steps: the first step of an advance refreshes
+    by message, the others through the windows."""
+    expect = os.environ.get("MPIGRAN_HALO", "") != "messages"
+    rows = [
+        (1, 5.75, 5.0, +0.55, +0.2, 0.0, 0.5),
+        (2, 6.73, 5.0, +0.45, -0.2, 0.0, 0.5),
+        (3, 0.3, 7.0, -0.2, 0.0, 0.5, 0.5),
+        (4, 11.5, 7.1, +0.1, 0.0, -0.5, 0.5),
+    ]
+    ser, par = engines(rows, L12)
+    agree(par.domain.shm == expect, f"shm {par.domain.shm}, expected {expect}")
+    run_and_compare(ser, par, 200, every=25)
