@@ -191,7 +191,9 @@ class StripDomain:
         """Whether the every-step ghost refresh goes through shared memory: when every
         neighbour runs on this node (``MPI_COMM_TYPE_SHARED``), each rank packs the rows
         its neighbours need into a window of its own, which they copy from directly.
-        ``MPIGRAN_HALO=messages`` keeps point-to-point messages (as between nodes)."""
+        ``MPIGRAN_HALO=messages`` keeps point-to-point messages (as between nodes). The
+        windows live until MPI ends (freeing them is collective, and a failing rank must
+        not leave the others waiting in it)."""
         self._win = None
         self._win_cap = 0
         self._peer_views = {}
@@ -239,8 +241,10 @@ class StripDomain:
         self._peer_views = {}
         for r in self.neighbours:
             rb, _ = self._win.Shared_query(self._node_rank[r])
-            ns = len(self._slots_of(r, self.P))
-            self._peer_views[r] = np.frombuffer(rb, np.float64).reshape(2, ns, cap, _NFWD)
+            slots = self._slots_of(r, self.P)
+            view = np.frombuffer(rb, np.float64).reshape(2, len(slots), cap, _NFWD)
+            # the slot of r's window that holds this rank's ghosts
+            self._peer_views[r] = view[:, slots.index(self.rank)]
 
     def shm_pack(self, e, parity):
         """Write the rows each neighbour needs into this rank's window (after the drift,
@@ -258,15 +262,7 @@ class StripDomain:
         self._win.Sync()
         for r in self.neighbours:
             sl = self.recv_slices[r]
-            j = self._slots_of(r, self.P).index(self.rank)
-            unpack_rows(g.G, sl.start, _NFWD, self._peer_views[r][parity, j, :sl.stop - sl.start])
-
-    def free(self):
-        """Release the shared-memory windows (collective)."""
-        if self._win is not None:
-            self._win.Unlock_all()
-            self._win.Free()
-            self._win = None
+            unpack_rows(g.G, sl.start, _NFWD, self._peer_views[r][parity, :sl.stop - sl.start])
 
     def select_owned(self, grains):
         """This rank's share of a full grain store (by reference position)."""
