@@ -160,7 +160,7 @@ class StripDomain:
         self.hi = self.L if self.rank == self.P - 1 else (self.rank + 1) * self.width
         self.left = (self.rank - 1) % self.P
         self.right = (self.rank + 1) % self.P
-        self.neighbours = sorted({self.left, self.right} - {self.rank})
+        self.neighbours = self._slots_of(self.rank, self.P)
         self.send_idx = {}
         self.recv_slices = {}
         self.migrated = 0          # grains sent away, for diagnostics and tests
@@ -217,7 +217,8 @@ class StripDomain:
 
     @staticmethod
     def _slots_of(rank, P):
-        """The neighbours of ``rank`` in slot order (one slot per neighbour)."""
+        """The neighbour strips of ``rank`` in order (one, or two): a rank's
+        ``neighbours``, and the slots of its shared-memory window."""
         return sorted({(rank - 1) % P, (rank + 1) % P} - {rank})
 
     def _shm_fit(self):

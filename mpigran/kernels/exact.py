@@ -88,7 +88,7 @@ def _round(p, n):
 @njit(cache=True)
 def exact_sum(a):
     p, n, special = _accumulate(a)
-    if special != 0.0 or special != special:
+    if special != 0.0:        # NaN != 0 too
         return special
     return _round(p, n)
 
@@ -98,7 +98,7 @@ def exact_partials(a):
     """Partials of the exact sum of ``a`` (to combine across ranks); the non-finite
     part, if any, as one more."""
     p, n, special = _accumulate(a)
-    if special != 0.0 or special != special:
+    if special != 0.0:        # NaN != 0 too
         out = np.empty(n + 1)
         out[:n] = p[:n]
         out[n] = special
