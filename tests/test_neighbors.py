@@ -57,10 +57,14 @@ def listed(pa, pb, ids):
     return np.sort(keys)
 
 
-def assert_global_order(pa, pb, C, ids, n, prm):
+def assert_global_order(pa, pb, back, C, ids, n, prm):
+    """Each pair in the run of its grain earlier in the key order (``back`` says which
+    of the two that is), runs in key order, each run's partners in key order."""
     key = order_keys(C, ids, n, prm)
-    k = np.stack([key[pa], ids[pb]])
-    order = np.lexsort((k[1], k[0]))
+    run = np.where(back, pb, pa)
+    part = np.where(back, pa, pb)
+    assert np.all(key[run] < key[part]), "a pair not in the run of its earlier grain"
+    order = np.lexsort((key[part], key[run]))
     assert np.array_equal(order, np.arange(pa.size)), "pairs not in the global order"
 
 
@@ -74,22 +78,24 @@ def test_periodic_box_any_split_gives_the_brute_force_list(seed):
     # forced ones: from almost every grain large to none
     assert np.isfinite(rauto) and np.sum(G[:, K.R] > rauto) >= 10
     for rsplit in (rauto, np.inf, 0.3, 0.6, 1.0, float(np.quantile(G[:, K.R], 0.999))):
-        pa, pb = find_pairs(G, C, ids, n, n, prm, SKIN, 0.0, L, True, rsplit)
+        pa, pb, back = find_pairs(G, C, ids, n, n, prm, SKIN, 0.0, L, True, rsplit)
         got = listed(pa, pb, ids)
         assert np.array_equal(got, want), (
             f"rsplit {rsplit}: {np.setdiff1d(want, got).size} pairs missing, "
             f"{np.setdiff1d(got, want).size} extra")
-        assert_global_order(pa, pb, C, ids, n, prm)
+        assert_global_order(pa, pb, back, C, ids, n, prm)
 
 
-def test_strip_with_ghosts_lists_owned_pairs_once():
+@pytest.mark.parametrize("lo_f, hi_f", [(0.3, 0.65), (0.0, 0.4), (0.7, 1.0), (0.93, 0.99)])
+def test_strip_with_ghosts_lists_owned_pairs_once(lo_f, hi_f):
     """A strip [lo, hi) of a periodic box: owned grains inside, ghosts within a halo of
     cutoff + skin on either side (wrapped coordinates), searched over [lo - halo,
     hi + halo) as ``StripDomain.cell_range`` gives it. Every pair with an owned grain
-    is listed; pairs of two ghosts are not."""
+    is listed, in the global order; pairs of two ghosts are not. The strips at the ends
+    of the box straddle the seam: their columns wrap to 0 inside the search."""
     G, C, ids, prm, L = broad_packing(2000, 5)
     cut = prm[K.P_CELL]
-    lo, hi, halo = 0.3 * L, 0.65 * L, cut + SKIN
+    lo, hi, halo = lo_f * L, hi_f * L, cut + SKIN
     u = (G[:, K.X] - lo) % L
     own = np.flatnonzero(u < hi - lo)
     ghost = np.flatnonzero((u >= hi - lo) & ((u < hi - lo + halo) | (u >= L - halo)))
@@ -100,12 +106,54 @@ def test_strip_with_ghosts_lists_owned_pairs_once():
     a = np.arange(n_tot)
     want = brute(G2, ids2, L, np.arange(n_own), a)
     for rsplit in (split_radius(G2[:n_own, K.R], SKIN), np.inf, 0.5):
-        pa, pb = find_pairs(G2, C2, ids2, n_own, n_tot, prm, SKIN, xo, width, False, rsplit)
+        pa, pb, back = find_pairs(G2, C2, ids2, n_own, n_tot, prm, SKIN, xo, width, False,
+                                  rsplit)
         got = listed(pa, pb, ids2)
         assert np.all((pa < n_own) | (pb < n_own)), "a pair of two ghosts listed"
         assert np.array_equal(got, want), (
             f"rsplit {rsplit}: {np.setdiff1d(want, got).size} pairs missing, "
             f"{np.setdiff1d(got, want).size} extra")
+        assert_global_order(pa, pb, back, C2, ids2, n_tot, prm)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_strip_whose_halos_nearly_close_the_ring(seed):
+    """Two strips of a box a few grains wide, as ``StripDomain`` cuts them: the strip
+    and its halos (2 R_max + skin each) span less than the box, but within a cell of
+    the grid of ``order_keys``, so both ends of the search share a global column. A
+    ghost at the far end of one halo then sits in the column where the other halo
+    starts, and its pairs with owned grains across the strip's edge must be listed."""
+    rng = np.random.default_rng(seed)
+    n = 400
+    r = np.clip(rng.normal(0.5, 0.05, n), 0.35, 0.65)
+    rmax = r.max()
+    halo = 2 * rmax + SKIN
+    L = 4 * halo + 0.5 * 4 * halo / int(4 * halo)     # strip + halos = L - cell / 2
+    G = np.zeros((n, K.NG))
+    C = np.zeros((n, K.NC))
+    x, y = rng.uniform(0.0, L, n), rng.uniform(0.0, 40.0, n)
+    G[:, K.X], G[:, K.Y], G[:, K.R] = x, y, r
+    C[:, K.XREF], C[:, K.YREF] = x, y
+    ids = rng.permutation(n).astype(np.int64) + 1
+    prm = np.zeros(K.NPARAM)
+    prm[K.P_L] = L
+    for rank in (0, 1):
+        lo, hi = rank * L / 2, (rank + 1) * L / 2
+        own = np.flatnonzero((x >= lo) & (x < hi))
+        u = (x - lo) % L
+        near = (u >= hi - lo) & ((u < hi - lo + r + rmax + SKIN) | (u >= L - r - rmax - SKIN))
+        rows = np.concatenate([own, np.flatnonzero(near)])
+        xo, width = lo - halo, hi - lo + 2 * halo
+        assert L - L / int(L) < width < L
+        G2, C2, ids2 = G[rows], C[rows], ids[rows]
+        pa, pb, back = find_pairs(G2, C2, ids2, own.size, rows.size, prm, SKIN, xo, width,
+                                  False, np.inf)
+        want = brute(G2, ids2, L, np.arange(own.size), np.arange(rows.size))
+        got = listed(pa, pb, ids2)
+        assert np.array_equal(got, want), (
+            f"rank {rank}: {np.setdiff1d(want, got).size} pairs missing, "
+            f"{np.setdiff1d(got, want).size} extra")
+        assert_global_order(pa, pb, back, C2, ids2, rows.size, prm)
 
 
 def test_narrow_periodic_box_wraps_large_grains_once():
@@ -115,67 +163,9 @@ def test_narrow_periodic_box_wraps_large_grains_once():
     n = ids.size
     want = brute(G, ids, L, np.arange(n), np.arange(n))
     for rsplit in (0.3, 0.5, np.inf):
-        pa, pb = find_pairs(G, C, ids, n, n, prm, SKIN, 0.0, L, True, rsplit)
+        pa, pb, back = find_pairs(G, C, ids, n, n, prm, SKIN, 0.0, L, True, rsplit)
         assert np.array_equal(listed(pa, pb, ids), want)
-
-
-@pytest.mark.parametrize("case", ["periodic", "strip"])
-def test_window_scan_and_stencil_scan_find_the_same_pairs(case):
-    """The two searches (cells one grain wide with a window per grain, used wherever it
-    fits, and the 3 x 3 stencil of wide cells, kept for narrow periodic boxes) give the
-    brute-force set, so which one runs never changes a list."""
-    from mpigran.kernels.neighbors import (_scan_windows, _scan_pairs, _windows_fit,
-                                           _global_order)
-    G, C, ids, prm, L = broad_packing(2500, 11)
-    n = ids.size
-    if case == "periodic":
-        xo, width, periodic, n_own, rows = 0.0, L, True, n, np.arange(n)
-    else:
-        halo = prm[K.P_CELL] + SKIN
-        lo, hi = 0.1 * L, 0.6 * L
-        u = (G[:, K.X] - lo) % L
-        own = np.flatnonzero(u < hi - lo)
-        ghost = np.flatnonzero((u >= hi - lo) & ((u < hi - lo + halo) | (u >= L - halo)))
-        rows = np.concatenate([own, ghost])
-        xo, width, periodic, n_own = lo - halo, hi - lo + 2 * halo, False, own.size
-    G, C, ids = G[rows], C[rows], ids[rows]
-    n_tot = rows.size
-    want = brute(G, ids, L, np.arange(n_own), np.arange(n_tot))
-    rmax = float(G[:, K.R].max())
-    for rsplit in (split_radius(G[:n_own, K.R], SKIN), np.inf, 0.4):
-        assert _windows_fit(width, periodic, rmax, rsplit, SKIN)
-        got = []
-        for scan in (_scan_windows, _scan_pairs):
-            pa = np.empty(40 * n_tot, np.int64)
-            pb = np.empty(40 * n_tot, np.int64)
-            m = scan(G, C, ids, n_own, n_tot, prm, SKIN, xo, width, periodic, rsplit, pa, pb)
-            assert m <= pa.size
-            qa, qb = _global_order(C, ids, n_own, n_tot, prm, pa[:m], pb[:m])
-            assert np.array_equal(listed(qa, qb, ids), want), (scan.__name__, rsplit)
-            got.append((qa, qb))
-        assert np.array_equal(got[0][0], got[1][0]) and np.array_equal(got[0][1], got[1][1])
-
-
-def test_global_positions_by_cell_and_by_sort_agree():
-    """Each grain's place in the global order, by counting into cells (the cells span a
-    few times the grains) or by sorting the keys (a rank whose cells span far more:
-    many strips), is the rank of its (cell, id) key."""
-    from mpigran.kernels.neighbors import global_positions, _positions_by_cell
-    G, C, ids, prm, L = broad_packing(3000, 4)
-    n = ids.size
-    want = np.empty(n, np.int64)
-    want[np.argsort(order_keys(C, ids, n, prm))] = np.arange(n)
-    assert _positions_by_cell(order_keys(C, ids, n, prm), np.empty(n, np.int64))
-    assert np.array_equal(global_positions(C, ids, n, prm), want)
-    # a few grains at the far ends of a tall box: the cells span too much to count
-    few = np.array([0, 1, 2, 3])
-    C2 = C[few].copy()
-    C2[0, K.YREF] = 1000.0
-    k2 = order_keys(C2, ids[few], 4, prm)
-    assert not _positions_by_cell(k2, np.empty(4, np.int64))
-    want2 = np.empty(4, np.int64)
-    want2[np.argsort(k2)] = np.arange(4)
-    assert np.array_equal(global_positions(C2, ids[few], 4, prm), want2)
+        assert_global_order(pa, pb, back, C, ids, n, prm)
 
 
 # ---------------------------------------------------------------------------------------

@@ -2,12 +2,15 @@
 across rebuilds by partner id.
 
 The pair list is built from the positions at the build (``XREF``, ``YREF``) and comes
-out in one global order that does not depend on the decomposition: grains are taken in
-the order of (cell of a fixed global grid, id), and each grain's pairs with
-higher-id partners in partner-id order. Summing pair forces in list order therefore adds
-each grain's contributions in the same sequence on any number of ranks. Because the
-list is a function of the reference positions only, a restart rebuilds exactly the list
-the interrupted run was using.
+out in one global order that does not depend on the decomposition: grains are ordered
+by the key of ``order_keys`` (row of a fixed global grid of cells, column, id); each
+pair belongs to the run of its grain earlier in that order, the runs follow the order,
+and each run lists its partners in the order too. The search visits grains and cells
+in key order, so the list comes out ordered and is never sorted as a whole. Each pair
+is stored lower id first (the orientation of its forces and shear history). Summing
+pair forces in list order therefore adds each grain's contributions in the same
+sequence on any number of ranks. Because the list is a function of the reference
+positions only, a restart rebuilds exactly the list the interrupted run was using.
 """
 import numpy as np
 from numba import njit
@@ -17,7 +20,6 @@ from .contact import seam
 from .layout import X, R, XREF, YREF, WYREF, WOFFREF, P_L, P_Y0
 
 KEY_SHIFT = np.int64(1) << np.int64(31)
-_CY_OFFSET = 1 << 20
 
 
 @njit(cache=True)
@@ -34,7 +36,7 @@ def order_keys(C, ids, n, prm):
     cw = L / ncx
     key = np.empty(n, np.int64)
     for i in range(n):
-        cx = min(int(C[i, XREF] / cw), ncx - 1)
+        cx = min(max(int(C[i, XREF] / cw), 0), ncx - 1)
         cy = min(max(int(np.floor((C[i, YREF] - prm[P_Y0]) / cw)), 0), 65535)
         z = np.int64(cy) * ncx + cx
         key[i] = z * KEY_SHIFT + ids[i]
@@ -42,33 +44,49 @@ def order_keys(C, ids, n, prm):
 
 
 @njit(cache=True)
-def _cell_grid(C, n_tot, L, xo, width, periodic, cs, ncx):
-    """Counting sort of grains [0, n_tot) by reference position into ``ncx`` columns over
-    the x range [xo, xo + width) (periodic when that is the whole box) and rows of
-    height cs."""
-    ymin = np.inf
-    ymax = -np.inf
+def _key_cells(C, ids, n_tot, L, y0, xo, periodic):
+    """The grains [0, n_tot) counted into the cells of ``order_keys``'s global grid, each
+    cell's grains by id, so that the sorted rows run through each cell in key order.
+    The rank's cells are addressed by row and local column: global column minus the
+    column of ``xo`` (modulo the columns), so a strip that straddles the seam keeps its
+    columns adjacent; a periodic search (the whole box) uses the global columns.
+    Returns (ncx, cw, cx0, ncl, row0, nrow, start, items): the global column count and
+    width, the first local column's global column, the local column count, the first
+    row and the row count, the cells' offsets into ``items``, and the rows sorted."""
+    ncx = min(max(1, int(L)), 65535)
+    cw = L / ncx
+    cx0 = 0
+    if not periodic:
+        cx0 = min(int((xo - L * np.floor(xo / L)) / cw), ncx - 1)
+    lcol = np.empty(n_tot, np.int64)
+    row = np.empty(n_tot, np.int64)
+    ncl = 1
+    row0 = 65535
+    row1 = 0
     for i in range(n_tot):
-        y = C[i, YREF]
-        ymin = min(ymin, y)
-        ymax = max(ymax, y)
+        lc = min(max(int(C[i, XREF] / cw), 0), ncx - 1) - cx0
+        if lc < 0:
+            lc += ncx
+        lcol[i] = lc
+        ncl = max(ncl, lc + 1)
+        cy = min(max(int(np.floor((C[i, YREF] - y0) / cw)), 0), 65535)
+        row[i] = cy
+        row0 = min(row0, cy)
+        row1 = max(row1, cy)
+    if periodic:
+        ncl = ncx
     if n_tot == 0:
-        ymin = 0.0
-        ymax = 0.0
-    ncy = max(1, int((ymax - ymin) / cs) + 1)
-    cwx = width / ncx
+        row0 = 0
+        row1 = 0
+    nrow = row1 - row0 + 1
+    ncell = nrow * ncl
+    start = np.zeros(ncell + 1, np.int64)
     cell = np.empty(n_tot, np.int64)
     for i in range(n_tot):
-        u = C[i, XREF] - xo
-        if not periodic:
-            u -= L * np.floor(u / L)
-        cx = min(max(int(u / cwx), 0), ncx - 1)
-        cy = min(int((C[i, YREF] - ymin) / cs), ncy - 1)
-        cell[i] = cy * ncx + cx
-    start = np.zeros(ncx * ncy + 1, np.int64)
-    for i in range(n_tot):
-        start[cell[i] + 1] += 1
-    for c in range(ncx * ncy):
+        c = (row[i] - row0) * ncl + lcol[i]
+        cell[i] = c
+        start[c + 1] += 1
+    for c in range(ncell):
         start[c + 1] += start[c]
     fill = start[:-1].copy()
     items = np.empty(n_tot, np.int64)
@@ -76,24 +94,304 @@ def _cell_grid(C, n_tot, L, xo, width, periodic, cs, ncx):
         c = cell[i]
         items[fill[c]] = i
         fill[c] += 1
-    return ncx, ncy, cell, start, items
+    for c in range(ncell):
+        # insertion sort of a cell's few grains by id
+        for e in range(start[c] + 1, start[c + 1]):
+            v = items[e]
+            f = e - 1
+            while f >= start[c] and ids[items[f]] > ids[v]:
+                items[f + 1] = items[f]
+                f -= 1
+            items[f + 1] = v
+    return ncx, cw, cx0, ncl, row0, nrow, start, items
+
+
+@njit(cache=True, inline="always")
+def _piece(k, clo, chi, ncl, periodic):
+    """Piece k (0, 1, 2) of the window of local columns [clo, chi] as consecutive columns
+    (a, b), empty when b < a: a periodic window wraps at most once on either side, or
+    covers the row once; a strip's is clipped to its columns."""
+    if not periodic:
+        if k > 0:
+            return 0, -1
+        return max(clo, 0), min(chi, ncl - 1)
+    if chi - clo + 1 >= ncl:
+        if k > 0:
+            return 0, -1
+        return 0, ncl - 1
+    if k == 0:
+        return max(clo, 0), min(chi, ncl - 1)
+    if k == 1:
+        if clo >= 0:
+            return 0, -1
+        return clo + ncl, ncl - 1
+    if chi < ncl:
+        return 0, -1
+    return 0, chi - ncl
+
+
+@njit(cache=True)
+def _large_pairs(sx, sy, sr, big, ghost, korder, start, ncx, cw, cx0, ncl, row0, nrow,
+                 L, y0, skin, rmax, periodic, tiny):
+    """The pairs with a large grain, each found from its large grain (of two large ones,
+    from the earlier in key order) in the whole square within R_i + R_max + skin, and
+    kept by their earlier grain in key order: (offsets per sorted row, partners)."""
+    n = sx.size
+    nbig = 0
+    for p in range(n):
+        if big[p]:
+            nbig += 1
+    cap = 16 * nbig + 16
+    while True:
+        first = np.empty(cap, np.int64)
+        second = np.empty(cap, np.int64)
+        m = 0
+        for p in range(n):
+            if not big[p]:
+                continue
+            xi = sx[p]
+            yi = sy[p]
+            if not (xi - xi == 0.0 and yi - yi == 0.0):
+                continue  # a non-finite grain has no partner (the run stops on it)
+            ri = sr[p] - skin
+            cut = ri + rmax + skin + tiny
+            gcp = min(max(int(xi / cw), 0), ncx - 1)
+            lcp = gcp - cx0
+            if lcp < 0:
+                lcp += ncx
+            clo = lcp - (gcp - int(np.floor((xi - cut) / cw)))
+            chi = lcp + (int(np.floor((xi + cut) / cw)) - gcp)
+            ry = min(max(int(np.floor((yi - y0) / cw)), 0), 65535)
+            rb = max(min(int(np.floor((yi - y0 - cut) / cw)), ry), row0)
+            rt = min(max(int(np.floor((yi - y0 + cut) / cw)), ry), row0 + nrow - 1)
+            for yy in range(rb, rt + 1):
+                base = (yy - row0) * ncl
+                for k in range(3):
+                    a, b = _piece(k, clo, chi, ncl, periodic)
+                    if b < a:
+                        continue
+                    for q in range(start[base + a], start[base + b + 1]):
+                        if q == p or (big[q] and korder[q] < korder[p]):
+                            continue
+                        if ghost[p] and ghost[q]:
+                            continue
+                        dx = seam(xi - sx[q], L)
+                        dy = yi - sy[q]
+                        rc = ri + sr[q]
+                        if dx * dx + dy * dy < rc * rc:
+                            if m < cap:
+                                if korder[p] < korder[q]:
+                                    first[m] = p
+                                    second[m] = q
+                                else:
+                                    first[m] = q
+                                    second[m] = p
+                            m += 1
+        if m <= cap:
+            break
+        cap = m
+    off = np.zeros(n + 1, np.int64)
+    for t in range(m):
+        off[first[t] + 1] += 1
+    for p in range(n):
+        off[p + 1] += off[p]
+    fill = off[:-1].copy()
+    part = np.empty(m, np.int64)
+    for t in range(m):
+        part[fill[first[t]]] = second[t]
+        fill[first[t]] += 1
+    return off, part
+
+
+@njit(cache=True)
+def _scan_keyed(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit, pa, pb,
+                back):
+    """Each close pair once, in the global order, found by its grain earlier in the key
+    order. Grains are taken in key order (``order_keys``: row of cells, column, id); a
+    small grain (radius at most ``rsplit``) tests, in its own row, the grains after it
+    in its cell and the cells of later columns, and every cell of the rows above, within
+    its own cutoff R_i + R_max(small) + skin; pairs with a large grain come from
+    ``_large_pairs``. A grain's partners come out in key order (the cells are visited in
+    it), merged with its large partners when it has any. Pairs are stored lower id
+    first; ``back`` marks those whose run grain is the second. Fills pa, pb, back up to
+    their size and returns the number of pairs (the caller retries if it is larger)."""
+    L = prm[P_L]
+    y0 = prm[P_Y0]
+    rmax = 0.0
+    for i in range(n_tot):
+        rmax = max(rmax, G[i, R])
+    rsplit = min(rsplit, rmax)
+    if not periodic and width + 3.0 * (L / min(max(1, int(L)), 65535)) >= L:
+        # a strip whose halos nearly close the ring: its first and last local columns
+        # would be one global column, whose grains are neighbours of both ends; the
+        # global columns, periodic, hold the same grains without that ambiguity
+        periodic = True
+    ncx, cw, cx0, ncl, row0, nrow, start, items = _key_cells(C, ids, n_tot, L, y0, xo,
+                                                             periodic)
+    # the local column where the global columns wrap to 0 (a strip over the seam)
+    wsplit = ncl
+    if cx0 > 0 and ncx - cx0 < ncl:
+        wsplit = ncx - cx0
+    sx = np.empty(n_tot)
+    sy = np.empty(n_tot)
+    sr = np.empty(n_tot)
+    big = np.empty(n_tot, np.bool_)
+    ghost = np.empty(n_tot, np.bool_)
+    for p in range(n_tot):
+        i = items[p]
+        sx[p] = C[i, XREF]
+        sy[p] = C[i, YREF]
+        sr[p] = G[i, R] + skin
+        big[p] = G[i, R] > rsplit
+        ghost[p] = i >= n_own
+    # key order of the sorted rows: each row from the local column of global column 0
+    korder = np.empty(n_tot, np.int64)
+    seq = np.empty(n_tot, np.int64)
+    o = 0
+    for rr in range(nrow):
+        for part in range(2):
+            a = wsplit if part == 0 else 0
+            b = ncl if part == 0 else wsplit
+            for p in range(start[rr * ncl + a], start[rr * ncl + b]):
+                korder[p] = o
+                seq[o] = p
+                o += 1
+    # a margin far above rounding and far below a grain: the window of a grain must
+    # hold every cell a partner within the cutoff can sit in
+    tiny = 1e-9 * (cw + L * 1e-6)
+    eoff, epart = _large_pairs(sx, sy, sr, big, ghost, korder, start, ncx, cw, cx0, ncl,
+                               row0, nrow, L, y0, skin, rmax, periodic, tiny)
+    cap = pa.size
+    hits = np.empty(n_tot + 1, np.int64)
+    npair = 0
+    for o in range(n_tot):
+        p = seq[o]
+        nh = 0
+        ordered = True
+        if not big[p] and sx[p] - sx[p] == 0.0 and sy[p] - sy[p] == 0.0:
+            xi = sx[p]
+            yi = sy[p]
+            ri = sr[p] - skin
+            cut = ri + rsplit + skin + tiny
+            gcp = min(max(int(xi / cw), 0), ncx - 1)
+            lcp = gcp - cx0
+            if lcp < 0:
+                lcp += ncx
+            clo = lcp - (gcp - int(np.floor((xi - cut) / cw)))
+            chi = lcp + (int(np.floor((xi + cut) / cw)) - gcp)
+            if not periodic:
+                clo = max(clo, 0)
+                chi = min(chi, ncl - 1)
+            ry = min(max(int(np.floor((yi - y0) / cw)), 0), 65535)
+            rt = min(max(int(np.floor((yi - y0 + cut) / cw)), ry), row0 + nrow - 1)
+            if clo >= 0 and chi < ncl and (chi < wsplit or clo >= wsplit):
+                # no column wraps in the window: one run a row, in the grain's own row
+                # the grains after it in its cell and the cells to its right; candidates
+                # branch-free into a buffer (whether one is close is unpredictable),
+                # unsigned indices (no wraparound)
+                for yy in range(ry, rt + 1):
+                    base = (yy - row0) * ncl
+                    q0 = np.uint64(p + 1) if yy == ry else np.uint64(start[base + clo])
+                    for qq in range(q0, np.uint64(start[base + chi + 1])):
+                        q = np.uint64(qq)
+                        dx = seam(xi - sx[q], L)
+                        dy = yi - sy[q]
+                        rc = ri + sr[q]
+                        hits[nh] = q
+                        nh += dx * dx + dy * dy < rc * rc
+            else:
+                # the window wraps: in the grain's own row, only cells of later global
+                # columns (the global column is the local one plus cx0, minus ncx from
+                # wsplit on), then its own cell after it
+                ordered = False
+                for yy in range(ry, rt + 1):
+                    same = yy == ry
+                    base = (yy - row0) * ncl
+                    for k in range(3):
+                        a, b = _piece(k, clo, chi, ncl, periodic)
+                        for sub in range(2):
+                            ra = a
+                            rb = b
+                            if same:
+                                if sub == 0:
+                                    rb = min(b, wsplit - 1)
+                                    ra = max(a, gcp - cx0 + 1)
+                                else:
+                                    ra = max(max(a, wsplit), gcp - cx0 + ncx + 1)
+                            elif sub == 1:
+                                break
+                            if rb < ra:
+                                continue
+                            for q in range(start[base + ra], start[base + rb + 1]):
+                                dx = seam(xi - sx[q], L)
+                                dy = yi - sy[q]
+                                rc = ri + sr[q]
+                                hits[nh] = q
+                                nh += dx * dx + dy * dy < rc * rc
+                c = (ry - row0) * ncl + lcp
+                for q in range(p + 1, start[c + 1]):
+                    dx = seam(xi - sx[q], L)
+                    dy = yi - sy[q]
+                    rc = ri + sr[q]
+                    hits[nh] = q
+                    nh += dx * dx + dy * dy < rc * rc
+            # large partners come from _large_pairs; pairs of two ghosts are their
+            # owners'
+            m = 0
+            gp = ghost[p]
+            for t in range(nh):
+                q = hits[t]
+                if not (big[q] or (gp and ghost[q])):
+                    hits[m] = q
+                    m += 1
+            nh = m
+        if eoff[p + 1] > eoff[p]:
+            ordered = False
+            for t in range(eoff[p], eoff[p + 1]):
+                hits[nh] = epart[t]
+                nh += 1
+        if not ordered:
+            # insertion sort of the grain's few partners into key order
+            for t in range(1, nh):
+                v = hits[t]
+                f = t - 1
+                while f >= 0 and korder[hits[f]] > korder[v]:
+                    hits[f + 1] = hits[f]
+                    f -= 1
+                hits[f + 1] = v
+        i = items[p]
+        for t in range(nh):
+            j = items[hits[t]]
+            if npair < cap:
+                if ids[i] < ids[j]:
+                    pa[npair] = i
+                    pb[npair] = j
+                    back[npair] = False
+                else:
+                    pa[npair] = j
+                    pb[npair] = i
+                    back[npair] = True
+            npair += 1
+    return npair
 
 
 def find_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit=np.inf):
     """Half pair list of grains whose reference positions are closer than
-    R_i + R_j + skin, oriented with the lower global id first, in the global order;
-    pairs of two ghosts are left to their owners. ``rsplit``: grains larger than this are
-    searched separately (``split_radius``). Returns (pa, pb) as int64 arrays."""
+    R_i + R_j + skin, each pair stored lower id first, in the global order (module
+    docstring); pairs of two ghosts are left to their owners. ``xo``, ``width``: the x
+    range searched (a strip with its halos, or the whole box when ``periodic``).
+    ``rsplit``: grains larger than this are searched separately (``split_radius``).
+    Returns (pa, pb, back): int64 rows, and whether each pair's run grain (the earlier
+    in the key order) is its second."""
     cap = 4 * n_tot + 16
-    rmax = float(G[:n_tot, R].max()) if n_tot else 0.0
-    scan = (_scan_windows if _windows_fit(width, periodic, rmax, rsplit, skin)
-            else _scan_pairs)
     while True:
         pa = np.empty(cap, np.int64)
         pb = np.empty(cap, np.int64)
-        n = scan(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit, pa, pb)
+        back = np.empty(cap, np.bool_)
+        n = _scan_keyed(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit, pa,
+                        pb, back)
         if n <= cap:
-            return _global_order(C, ids, n_own, n_tot, prm, pa[:n], pb[:n])
+            return pa[:n], pb[:n], back[:n]
         cap = n
 
 
@@ -101,7 +399,7 @@ def split_radius(radii, skin):
     """The radius above which grains are searched as 'large' (LAMMPS's neighbor multi, in
     two classes). Cells sized by the largest grain of a broad distribution (the bench
     states' Gaussian tail reaches 3.2 R̄) hold ten grains and most candidates are far
-    apart; cells sized for all but the largest 1%, with each large grain scanning the
+    apart; windows sized for all but the largest 1%, with each large grain scanning the
     wider square it needs, make the search of those states 20% faster. Measured on
     them, splitting lower costs more in the large grains' scans than it saves. The
     choice changes the search, never the list."""
@@ -114,416 +412,47 @@ def split_radius(radii, skin):
 
 
 @njit(cache=True)
-def _scan_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit, pa, pb):
-    """Each close pair once, oriented lower id first. Pairs of two small grains (radius
-    at most ``rsplit``) come from the forward half of the 3 x 3 stencil of cells
-    2 rsplit + skin wide; each large grain scans every cell within its own reach and
-    takes its pairs with small grains and with later large ones. Fills pa, pb up to
-    their size and returns the number of pairs (the caller retries if it is larger); the
-    arrays are never reallocated inside the loop, which would cost reference counting
-    per candidate."""
-    L = prm[P_L]
-    rmax = 0.0
-    for i in range(n_tot):
-        rmax = max(rmax, G[i, R])
-    rsplit = min(rsplit, rmax)
-    cs = 2.0 * rsplit + skin
-    ncx = max(1, int(width / cs))
-    if periodic and ncx < 3:
-        ncx = 1  # one column: the minimum image finds pairs across the seam
-    ncx, ncy, cell, start, items = _cell_grid(C, n_tot, L, xo, width, periodic, cs, ncx)
-    sx = np.empty(n_tot)
-    sy = np.empty(n_tot)
-    sr = np.empty(n_tot)
-    big = np.empty(n_tot, np.bool_)
-    for p in range(n_tot):
-        i = items[p]
-        sx[p] = C[i, XREF]
-        sy[p] = C[i, YREF]
-        sr[p] = G[i, R] + skin
-        big[p] = G[i, R] > rsplit
-    cap = pa.size
-    npair = 0
-    # small pairs. The candidate cells of a cell as ranges of consecutive cells
-    # [lo, hi); the first range starts with the cell itself (its grains after p). Away
-    # from the first and last column the forward stencil is two such ranges: the cell
-    # and its right neighbour, and the three cells above (fewer, longer inner loops)
-    ox = np.array([1, -1, 0, 1])
-    oy = np.array([0, 1, 1, 1])
-    rlo = np.empty(5, np.int64)
-    rhi = np.empty(5, np.int64)
-    for c in range(ncx * ncy):
-        cy = c // ncx
-        cx = c - cy * ncx
-        nr = 1
-        rlo[0] = c
-        rhi[0] = c + 1
-        if ncx >= 3 and 0 < cx < ncx - 1:
-            rhi[0] = c + 2
-            if cy + 1 < ncy:
-                rlo[1] = c + ncx - 1
-                rhi[1] = c + ncx + 2
-                nr = 2
-        else:
-            for nb in range(4):
-                if ncx == 1 and ox[nb] != 0:
-                    continue
-                ny = cy + oy[nb]
-                if ny >= ncy:
-                    continue
-                nx = cx + ox[nb]
-                if periodic:
-                    nx = nx % ncx
-                elif nx < 0 or nx >= ncx:
-                    continue
-                rlo[nr] = ny * ncx + nx
-                rhi[nr] = rlo[nr] + 1
-                nr += 1
-        for p in range(start[c], start[c + 1]):
-            if big[p]:
-                continue
-            xi = sx[p]
-            yi = sy[p]
-            ri = sr[p] - skin
-            ghost_i = items[p] >= n_own
-            for r in range(nr):
-                q0 = p + 1 if r == 0 else start[rlo[r]]
-                for q in range(q0, start[rhi[r]]):
-                    dx = seam(xi - sx[q], L)
-                    dy = yi - sy[q]
-                    rc = ri + sr[q]
-                    if dx * dx + dy * dy < rc * rc and not big[q]:
-                        i = items[p]
-                        j = items[q]
-                        if ghost_i and j >= n_own:
-                            continue
-                        if npair < cap:
-                            if ids[i] < ids[j]:
-                                pa[npair] = i
-                                pb[npair] = j
-                            else:
-                                pa[npair] = j
-                                pb[npair] = i
-                        npair += 1
-    # pairs with a large grain: the whole square of cells within its reach, each column
-    # and row once. (The append below repeats the one above on purpose: as an
-    # inline="always" helper taking the arrays it makes the whole search 37% slower.)
-    for p in range(n_tot):
-        if not big[p]:
-            continue
-        xi = sx[p]
-        yi = sy[p]
-        ri = sr[p] - skin
-        ghost_i = items[p] >= n_own
-        c = cell[items[p]]
-        cy = c // ncx
-        cx = c - cy * ncx
-        reach = int(np.ceil((ri + rmax + skin) / cs))
-        if periodic:
-            x0 = cx - reach
-            ncol = min(2 * reach + 1, ncx)
-        else:
-            x0 = max(cx - reach, 0)
-            ncol = min(cx + reach, ncx - 1) - x0 + 1
-        for yy in range(max(cy - reach, 0), min(cy + reach, ncy - 1) + 1):
-            for k in range(ncol):
-                nx = (x0 + k) % ncx
-                cc = yy * ncx + nx
-                for q in range(start[cc], start[cc + 1]):
-                    if big[q] and q <= p:
-                        continue
-                    dx = seam(xi - sx[q], L)
-                    dy = yi - sy[q]
-                    rc = ri + sr[q]
-                    if dx * dx + dy * dy < rc * rc:
-                        i = items[p]
-                        j = items[q]
-                        if ghost_i and j >= n_own:
-                            continue
-                        if npair < cap:
-                            if ids[i] < ids[j]:
-                                pa[npair] = i
-                                pb[npair] = j
-                            else:
-                                pa[npair] = j
-                                pb[npair] = i
-                        npair += 1
-    return npair
-
-
-# search cells of the windowed scan, in units of the cutoff of two small grains
-# (2 rsplit + skin): about two mean grains wide for the bench states. Measured on them
-# (0.35 to 1.6): smaller cells mean fewer distance tests but more, shorter runs; 0.8 is
-# 7% faster than 0.45 and 10% faster than 1.6
-WINDOW_CELL = 0.8
-
-
-@njit(cache=True)
-def _scan_windows(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit, pa, pb):
-    """The pairs of ``_scan_pairs`` (the same set: the same distance test on the same
-    differences), found through cells about two grains wide and a window per grain: a
-    grain scans, in each row of cells its reach touches, the one run of consecutive
-    cells within its own cutoff R_i + R_max(small) + skin, forward of itself (its own
-    cell after it, the cells to its right in its row, the rows above). The runs are
-    contiguous in the cell-sorted arrays, so a grain's candidates are a few linear
-    sweeps, and a small grain's window is sized by its own radius, not by the largest:
-    0.6 of the distance tests of a 3 x 3 stencil of cells 2 R_max + skin wide. Large grains
-    (radius above ``rsplit``) scan the whole square within R_i + R_max + skin and take
-    their pairs with small grains and with later large ones. Needs a box at least
-    2 (2 R_max + skin) + 3 cells wide when periodic (the caller checks:
-    ``_windows_fit``). Fills pa, pb up to their size and returns the number of pairs."""
-    L = prm[P_L]
-    rmax = 0.0
-    for i in range(n_tot):
-        rmax = max(rmax, G[i, R])
-    rsplit = min(rsplit, rmax)
-    cs = WINDOW_CELL * (2.0 * rsplit + skin)
-    ncx = max(1, int(width / cs))
-    ncx, ncy, cell, start, items = _cell_grid(C, n_tot, L, xo, width, periodic, cs, ncx)
-    cwx = width / ncx
-    ymin = np.inf
-    for i in range(n_tot):
-        ymin = min(ymin, C[i, YREF])
-    sx = np.empty(n_tot)
-    sy = np.empty(n_tot)
-    sr = np.empty(n_tot)
-    big = np.empty(n_tot, np.bool_)
-    for p in range(n_tot):
-        i = items[p]
-        sx[p] = C[i, XREF]
-        sy[p] = C[i, YREF]
-        sr[p] = G[i, R] + skin
-        big[p] = G[i, R] > rsplit
-    # a margin far above rounding and far below a grain: the window of a grain must
-    # hold every cell a partner within the cutoff can sit in
-    tiny = 1e-9 * (cs + L * 1e-6)
-    cap = pa.size
-    hits = np.empty(n_tot + 1, np.int64)
-    npair = 0
-    for c in range(ncx * ncy):
-        cy = c // ncx
-        for p in range(start[c], start[c + 1]):
-            bp = big[p]
-            xi = sx[p]
-            yi = sy[p]
-            ri = sr[p] - skin
-            cut = ri + (rmax if bp else rsplit) + skin + tiny
-            u = xi - xo
-            if not periodic:
-                u -= L * np.floor(u / L)
-            clo = int(np.floor((u - cut) / cwx))
-            chi = int(np.floor((u + cut) / cwx))
-            rtop = min(int(np.floor((yi - ymin + cut) / cs)), ncy - 1)
-            rbot = cy
-            if bp:
-                rbot = max(int(np.floor((yi - ymin - cut) / cs)), 0)
-            if not periodic:
-                clo = max(clo, 0)
-                chi = min(chi, ncx - 1)
-            ghost_i = items[p] >= n_own
-            cx = c - cy * ncx
-            nh = 0
-            for yy in range(rbot, rtop + 1):
-                # the run of cells of this row: the whole window, or in a small grain's
-                # own row the cells after its own (its own cell from the grain after it)
-                a0 = clo
-                if yy == cy and not bp:
-                    a0 = cx
-                a1 = chi
-                # at most two pieces of consecutive cells (a periodic row wraps)
-                for piece in range(2):
-                    if piece == 0:
-                        lo_c = a0
-                        hi_c = a1
-                        if periodic and lo_c < 0:
-                            lo_c = 0
-                        if periodic and hi_c >= ncx:
-                            hi_c = ncx - 1
-                    else:
-                        if not periodic:
-                            break
-                        if a0 < 0:
-                            lo_c = a0 + ncx
-                            hi_c = ncx - 1
-                        elif a1 >= ncx:
-                            lo_c = 0
-                            hi_c = a1 - ncx
-                        else:
-                            break
-                    if hi_c < lo_c:
-                        continue
-                    q0 = start[yy * ncx + lo_c]
-                    q1 = start[yy * ncx + hi_c + 1]
-                    if yy == cy and not bp and piece == 0:
-                        q0 = p + 1
-                    # candidates branch-free into a buffer (whether one is close is
-                    # unpredictable; 10-18% faster), unsigned indices (no wraparound)
-                    for qq in range(np.uint64(q0), np.uint64(q1)):
-                        q = np.uint64(qq)
-                        dx = seam(xi - sx[q], L)
-                        dy = yi - sy[q]
-                        rc = ri + sr[q]
-                        hits[nh] = q
-                        nh += dx * dx + dy * dy < rc * rc
-            i = items[p]
-            for t in range(nh):
-                q = hits[t]
-                if big[q]:
-                    # a large partner: found from the large grain (the earlier of two
-                    # large ones)
-                    if not bp or q <= p:
-                        continue
-                j = items[q]
-                if ghost_i and j >= n_own:
-                    continue
-                if npair < cap:
-                    if ids[i] < ids[j]:
-                        pa[npair] = i
-                        pb[npair] = j
-                    else:
-                        pa[npair] = j
-                        pb[npair] = i
-                npair += 1
-    return npair
-
-
-def _windows_fit(width, periodic, rmax, rsplit, skin):
-    """Whether ``_scan_windows`` applies: a periodic box must be wide enough that no
-    window wraps onto itself."""
-    if not periodic:
-        return True
-    rs = min(rsplit, rmax)
-    cs = WINDOW_CELL * (2.0 * rs + skin)
-    ncx = int(width / cs)
-    reach = int(np.ceil((2.0 * rmax + skin) / cs)) + 2
-    return ncx >= 2 * reach + 3
-
-
-def _global_order(C, ids, n_own, n_tot, prm, pa, pb):
-    """Put pairs in the global order: by the (cell row, id) key of their first grain,
-    then by the id of the second. The grains need not be stored in that order (they are
-    reordered only every few builds: ``SORT_EVERY``); numpy's stable sort of their keys,
-    nearly sorted, is close to linear."""
-    return _order_pairs(ids, n_tot, global_positions(C, ids, n_tot, prm), pa, pb)
-
-
-def global_positions(C, ids, n_tot, prm):
-    """Each grain's place in the global (cell row, id) order: a counting sort by cell
-    where this rank's cells span a range of a few times its grains (one or two strips),
-    numpy's sort of the keys otherwise."""
-    key = order_keys(C, ids, n_tot, prm)
-    pos = np.empty(n_tot, np.int64)
-    if not _positions_by_cell(key, pos):
-        pos[np.argsort(key, kind="stable")] = np.arange(n_tot)
-    return pos
-
-
-@njit(cache=True)
-def _positions_by_cell(key, pos):
-    """pos[i] = rank of key[i] among the keys (cell * KEY_SHIFT + id, all distinct), by
-    counting the keys into their cells and sorting each cell's few by key; False (pos
-    untouched) when the cells span more than 4 n + 4096."""
-    n = key.size
-    if n == 0:
-        return True
-    zmin = key[0] // KEY_SHIFT
-    zmax = zmin
-    for i in range(n):
-        z = key[i] // KEY_SHIFT
-        zmin = min(zmin, z)
-        zmax = max(zmax, z)
-    nz = zmax - zmin + 1
-    if nz > 4 * n + 4096:
-        return False
-    off = np.zeros(nz + 1, np.int64)
-    for i in range(n):
-        off[key[i] // KEY_SHIFT - zmin + 1] += 1
-    for c in range(nz):
-        off[c + 1] += off[c]
-    fill = off[:-1].copy()
-    order = np.empty(n, np.int64)
-    for i in range(n):
-        c = key[i] // KEY_SHIFT - zmin
-        order[fill[c]] = i
-        fill[c] += 1
-    for c in range(nz):
-        for e in range(off[c] + 1, off[c + 1]):
-            v = order[e]
-            f = e - 1
-            while f >= off[c] and key[order[f]] > key[v]:
-                order[f + 1] = order[f]
-                f -= 1
-            order[f + 1] = v
-    for o in range(n):
-        pos[order[o]] = o
-    return True
-
-
-@njit(cache=True)
-def _order_pairs(ids, n_tot, pos, pa, pb):
-    """Counting sort of the pairs by the global position ``pos`` of their first grain,
-    then insertion sort of each grain's few partners by id."""
-    off = np.zeros(n_tot + 1, np.int64)
-    for k in range(pa.size):
-        off[pos[pa[k]] + 1] += 1
-    for o in range(n_tot):
-        off[o + 1] += off[o]
-    fill = off[:-1].copy()
-    qa = np.empty(pa.size, np.int64)
-    qb = np.empty(pa.size, np.int64)
-    for k in range(pa.size):
-        o = pos[pa[k]]
-        e = fill[o]
-        qa[e] = pa[k]
-        qb[e] = pb[k]
-        fill[o] += 1
-    for o in range(n_tot):
-        # insertion sort of a grain's few partners by id
-        for e in range(off[o] + 1, off[o + 1]):
-            v = qb[e]
-            f = e - 1
-            while f >= off[o] and ids[qb[f]] > ids[v]:
-                qb[f + 1] = qb[f]
-                f -= 1
-            qb[f + 1] = v
-    return qa, qb
-
-
-@njit(cache=True)
-def carry_pair_history(ids, n_tot, opa, opb, oS, pa, pb, S):
-    """S[k] = the shear displacement the old list (opa, opb, oS) held for the pair
+def carry_pair_history(n_tot, opa, opb, oback, oS, pa, pb, back, S):
+    """S[k] = the shear displacement the old list (opa, opb, oback, oS) held for the pair
     (pa[k], pb[k]), 0 if none: both lists over the same rows (the grains were neither
-    reordered nor migrated in between) and in a global order, so each grain's pairs as
-    first grain are one run in each, in partner-id order: a merge of the two runs, with
-    no copy of the old list. Returns the number of nonzero old entries not found again."""
+    reordered nor migrated in between) and in the global order, so each grain's pairs
+    as run grain are one short run in each. A pair is looked for in the old run of its
+    run grain, and, when the two grains' key order has turned since, in its partner's.
+    No copy of the old list, no hash table. Returns the number of nonzero old entries
+    not found again."""
     ostart = np.zeros(n_tot, np.int64)
     oend = np.zeros(n_tot, np.int64)
     nz = 0
+    prev = -1
     for k in range(opa.size):
-        a = opa[k]
-        if k == 0 or opa[k - 1] != a:
-            ostart[a] = k
-        oend[a] = k + 1
+        r = opb[k] if oback[k] else opa[k]
+        if r != prev:
+            ostart[r] = k
+            prev = r
+        oend[r] = k + 1
         if oS[k] != 0.0:
             nz += 1
     found = 0
-    e = 0
-    e1 = 0
     for k in range(pa.size):
         a = pa[k]
-        if k == 0 or pa[k - 1] != a:
-            e = ostart[a]
-            e1 = oend[a]
-        j = pb[k]
-        b = ids[j]
-        while e < e1 and ids[opb[e]] < b:
-            e += 1
-        if e < e1 and opb[e] == j:
-            v = oS[e]
-            S[k] = v
-            if v != 0.0:
-                found += 1
-            e += 1
+        b = pb[k]
+        r = b if back[k] else a
+        q = a if back[k] else b
+        v = 0.0
+        hit = False
+        for e in range(ostart[r], oend[r]):
+            if opa[e] == a and opb[e] == b:
+                v = oS[e]
+                hit = True
+                break
+        if not hit:
+            for e in range(ostart[q], oend[q]):
+                if opa[e] == a and opb[e] == b:
+                    v = oS[e]
+                    break
+        S[k] = v
+        if v != 0.0:
+            found += 1
     return nz - found
 
 
