@@ -416,44 +416,40 @@ def carry_pair_history(n_tot, opa, opb, oback, oS, pa, pb, back, S):
     """S[k] = the shear displacement the old list (opa, opb, oback, oS) held for the pair
     (pa[k], pb[k]), 0 if none: both lists over the same rows (the grains were neither
     reordered nor migrated in between) and in the global order, so each grain's pairs
-    as run grain are one short run in each. A pair is looked for in the old run of its
-    run grain, and, when the two grains' key order has turned since, in its partner's.
-    No copy of the old list, no hash table. Returns the number of nonzero old entries
-    not found again."""
-    ostart = np.zeros(n_tot, np.int64)
-    oend = np.zeros(n_tot, np.int64)
-    nz = 0
+    as run grain are one short run of the new list. Each nonzero old entry is looked for
+    in the new run of its old run grain, and, when the two grains' key order has turned
+    since, in its partner's. No copy of the old list, no hash table. Returns the number
+    of nonzero old entries not found again."""
+    nstart = np.zeros(n_tot, np.int64)
+    nend = np.zeros(n_tot, np.int64)
     prev = -1
-    for k in range(opa.size):
-        r = opb[k] if oback[k] else opa[k]
-        if r != prev:
-            ostart[r] = k
-            prev = r
-        oend[r] = k + 1
-        if oS[k] != 0.0:
-            nz += 1
-    found = 0
     for k in range(pa.size):
-        a = pa[k]
-        b = pb[k]
-        r = b if back[k] else a
-        q = a if back[k] else b
-        v = 0.0
+        r = pb[k] if back[k] else pa[k]
+        if r != prev:
+            nstart[r] = k
+            prev = r
+        nend[r] = k + 1
+    lost = 0
+    for e in range(opa.size):
+        v = oS[e]
+        if v == 0.0:
+            continue
+        a = opa[e]
+        b = opb[e]
+        r = b if oback[e] else a
         hit = False
-        for e in range(ostart[r], oend[r]):
-            if opa[e] == a and opb[e] == b:
-                v = oS[e]
-                hit = True
-                break
-        if not hit:
-            for e in range(ostart[q], oend[q]):
-                if opa[e] == a and opb[e] == b:
-                    v = oS[e]
+        for t in range(2):
+            for k in range(nstart[r], nend[r]):
+                if pa[k] == a and pb[k] == b:
+                    S[k] = v
+                    hit = True
                     break
-        S[k] = v
-        if v != 0.0:
-            found += 1
-    return nz - found
+            if hit:
+                break
+            r = a if r == b else b
+        if not hit:
+            lost += 1
+    return lost
 
 
 @njit(cache=True)
