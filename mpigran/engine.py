@@ -111,7 +111,7 @@ class Engine:
         self.rebuild_seconds = 0.0      # one rank: wall-clock time in rebuilds (bench)
         empty = np.zeros(0, np.int64)
         self.pa = self.pb = self.wi = self.wk = empty
-        self.pback = np.zeros(0, np.bool_)
+        self.runs = (empty, empty)         # each grain's run of the pair list
         self.S = np.zeros(0)
         self.WS = np.zeros(0)
         self.F = np.zeros((grains.ids.size, K.NF))
@@ -182,7 +182,7 @@ class Engine:
             elif self.domain is None and not will_sort:
                 # the grains keep their rows: the old lists' histories are carried into
                 # the new lists run by run, both in the global order (no hash table)
-                carry = (self.pa, self.pb, self.pback, self.S, self.wi, self.wk, self.WS)
+                carry = (self.pa, self.pb, self.runs, self.S, self.wi, self.wk, self.WS)
                 history = _NO_HISTORY
             else:
                 history = self.history()
@@ -217,9 +217,9 @@ class Engine:
             self.domain.borders(self)
         self.ensure_force_capacity()
         xo, width, periodic = self._strip_geometry()
-        self.pa, self.pb, self.pback = find_pairs(g.G, g.C, g.ids, g.n_own, g.n_tot,
-                                                  self.prm, self.skin, xo, width, periodic,
-                                                  self._rsplit)
+        self.pa, self.pb, self.runs = find_pairs(g.G, g.C, g.ids, g.n_own, g.n_tot,
+                                                 self.prm, self.skin, xo, width, periodic,
+                                                 self._rsplit)
         self.wi, self.wk = find_wall_pairs(g.G, g.C, g.n_own, w.gx, w.start, w.ids, w.state,
                                            self.L, w.radius, self.skin)
         self.S = np.zeros(self.pa.size)
@@ -227,9 +227,9 @@ class Engine:
         keys, s = history
         lost = 0
         if carry is not None:
-            opa, opb, oback, oS, owi, owk, oWS = carry
-            lost = carry_pair_history(g.n_tot, opa, opb, oback, oS, self.pa, self.pb,
-                                      self.pback, self.S)
+            opa, opb, (ostart, oend), oS, owi, owk, oWS = carry
+            lost = carry_pair_history(ostart, oend, opa, opb, oS, *self.runs, self.pa,
+                                      self.pb, self.S)
             lost += carry_wall_history(w.ids, owi, owk, oWS, self.wi, self.wk, self.WS)
         elif self.frictional and keys.size:
             tk, ts = history_table(keys, s)

@@ -57,12 +57,18 @@ def listed(pa, pb, ids):
     return np.sort(keys)
 
 
-def assert_global_order(pa, pb, back, C, ids, n, prm):
-    """Each pair in the run of its grain earlier in the key order (``back`` says which
-    of the two that is), runs in key order, each run's partners in key order."""
+def assert_global_order(pa, pb, runs, C, ids, n, prm):
+    """Each pair in the run of its grain earlier in the key order (``runs``: grain i's
+    pairs are [rstart[i], rend[i])), runs in key order, each run's partners in key
+    order."""
     key = order_keys(C, ids, n, prm)
-    run = np.where(back, pb, pa)
-    part = np.where(back, pa, pb)
+    rstart, rend = runs
+    run = np.full(pa.size, -1)
+    for i in range(n):
+        run[rstart[i]:rend[i]] = i
+    assert np.all(run >= 0) and np.sum(rend - rstart) == pa.size, "runs do not tile the list"
+    assert np.all((run == pa) | (run == pb)), "a pair in the run of neither grain"
+    part = np.where(run == pa, pb, pa)
     assert np.all(key[run] < key[part]), "a pair not in the run of its earlier grain"
     order = np.lexsort((key[part], key[run]))
     assert np.array_equal(order, np.arange(pa.size)), "pairs not in the global order"
@@ -78,12 +84,12 @@ def test_periodic_box_any_split_gives_the_brute_force_list(seed):
     # forced ones: from almost every grain large to none
     assert np.isfinite(rauto) and np.sum(G[:, K.R] > rauto) >= 10
     for rsplit in (rauto, np.inf, 0.3, 0.6, 1.0, float(np.quantile(G[:, K.R], 0.999))):
-        pa, pb, back = find_pairs(G, C, ids, n, n, prm, SKIN, 0.0, L, True, rsplit)
+        pa, pb, runs = find_pairs(G, C, ids, n, n, prm, SKIN, 0.0, L, True, rsplit)
         got = listed(pa, pb, ids)
         assert np.array_equal(got, want), (
             f"rsplit {rsplit}: {np.setdiff1d(want, got).size} pairs missing, "
             f"{np.setdiff1d(got, want).size} extra")
-        assert_global_order(pa, pb, back, C, ids, n, prm)
+        assert_global_order(pa, pb, runs, C, ids, n, prm)
 
 
 @pytest.mark.parametrize("lo_f, hi_f", [(0.3, 0.65), (0.0, 0.4), (0.7, 1.0), (0.93, 0.99)])
@@ -106,14 +112,14 @@ def test_strip_with_ghosts_lists_owned_pairs_once(lo_f, hi_f):
     a = np.arange(n_tot)
     want = brute(G2, ids2, L, np.arange(n_own), a)
     for rsplit in (split_radius(G2[:n_own, K.R], SKIN), np.inf, 0.5):
-        pa, pb, back = find_pairs(G2, C2, ids2, n_own, n_tot, prm, SKIN, xo, width, False,
+        pa, pb, runs = find_pairs(G2, C2, ids2, n_own, n_tot, prm, SKIN, xo, width, False,
                                   rsplit)
         got = listed(pa, pb, ids2)
         assert np.all((pa < n_own) | (pb < n_own)), "a pair of two ghosts listed"
         assert np.array_equal(got, want), (
             f"rsplit {rsplit}: {np.setdiff1d(want, got).size} pairs missing, "
             f"{np.setdiff1d(got, want).size} extra")
-        assert_global_order(pa, pb, back, C2, ids2, n_tot, prm)
+        assert_global_order(pa, pb, runs, C2, ids2, n_tot, prm)
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -146,14 +152,14 @@ def test_strip_whose_halos_nearly_close_the_ring(seed):
         xo, width = lo - halo, hi - lo + 2 * halo
         assert L - L / int(L) < width < L
         G2, C2, ids2 = G[rows], C[rows], ids[rows]
-        pa, pb, back = find_pairs(G2, C2, ids2, own.size, rows.size, prm, SKIN, xo, width,
+        pa, pb, runs = find_pairs(G2, C2, ids2, own.size, rows.size, prm, SKIN, xo, width,
                                   False, np.inf)
         want = brute(G2, ids2, L, np.arange(own.size), np.arange(rows.size))
         got = listed(pa, pb, ids2)
         assert np.array_equal(got, want), (
             f"rank {rank}: {np.setdiff1d(want, got).size} pairs missing, "
             f"{np.setdiff1d(got, want).size} extra")
-        assert_global_order(pa, pb, back, C2, ids2, rows.size, prm)
+        assert_global_order(pa, pb, runs, C2, ids2, rows.size, prm)
 
 
 def test_narrow_periodic_box_wraps_large_grains_once():
@@ -163,9 +169,9 @@ def test_narrow_periodic_box_wraps_large_grains_once():
     n = ids.size
     want = brute(G, ids, L, np.arange(n), np.arange(n))
     for rsplit in (0.3, 0.5, np.inf):
-        pa, pb, back = find_pairs(G, C, ids, n, n, prm, SKIN, 0.0, L, True, rsplit)
+        pa, pb, runs = find_pairs(G, C, ids, n, n, prm, SKIN, 0.0, L, True, rsplit)
         assert np.array_equal(listed(pa, pb, ids), want)
-        assert_global_order(pa, pb, back, C, ids, n, prm)
+        assert_global_order(pa, pb, runs, C, ids, n, prm)
 
 
 # ---------------------------------------------------------------------------------------

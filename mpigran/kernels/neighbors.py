@@ -205,7 +205,7 @@ def _large_pairs(sx, sy, sr, big, ghost, korder, start, ncx, cw, cx0, ncl, row0,
 
 @njit(cache=True)
 def _scan_keyed(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit, pa, pb,
-                back):
+                rstart, rend):
     """Each close pair once, in the global order, found by its grain earlier in the key
     order. Grains are taken in key order (``order_keys``: row of cells, column, id); a
     small grain (radius at most ``rsplit``) tests, in its own row, the grains after it
@@ -213,8 +213,8 @@ def _scan_keyed(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit,
     its own cutoff R_i + R_max(small) + skin; pairs with a large grain come from
     ``_large_pairs``. A grain's partners come out in key order (the cells are visited in
     it), merged with its large partners when it has any. Pairs are stored lower id
-    first; ``back`` marks those whose run grain is the second. Fills pa, pb, back up to
-    their size and returns the number of pairs (the caller retries if it is larger)."""
+    first; grain i's run is [rstart[i], rend[i]). Fills pa, pb up to their size and
+    returns the number of pairs (the caller retries if it is larger)."""
     L = prm[P_L]
     y0 = prm[P_Y0]
     rmax = 0.0
@@ -360,18 +360,18 @@ def _scan_keyed(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit,
                     f -= 1
                 hits[f + 1] = v
         i = items[p]
+        rstart[i] = npair
         for t in range(nh):
             j = items[hits[t]]
             if npair < cap:
                 if ids[i] < ids[j]:
                     pa[npair] = i
                     pb[npair] = j
-                    back[npair] = False
                 else:
                     pa[npair] = j
                     pb[npair] = i
-                    back[npair] = True
             npair += 1
+        rend[i] = npair
     return npair
 
 
@@ -381,17 +381,18 @@ def find_pairs(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit=n
     docstring); pairs of two ghosts are left to their owners. ``xo``, ``width``: the x
     range searched (a strip with its halos, or the whole box when ``periodic``).
     ``rsplit``: grains larger than this are searched separately (``split_radius``).
-    Returns (pa, pb, back): int64 rows, and whether each pair's run grain (the earlier
-    in the key order) is its second."""
+    Returns (pa, pb, runs): int64 rows, and (rstart, rend): the pairs of grain i's run
+    (those whose earlier grain in the key order it is) are [rstart[i], rend[i])."""
     cap = 4 * n_tot + 16
+    rstart = np.empty(n_tot, np.int64)
+    rend = np.empty(n_tot, np.int64)
     while True:
         pa = np.empty(cap, np.int64)
         pb = np.empty(cap, np.int64)
-        back = np.empty(cap, np.bool_)
         n = _scan_keyed(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit, pa,
-                        pb, back)
+                        pb, rstart, rend)
         if n <= cap:
-            return pa[:n], pb[:n], back[:n]
+            return pa[:n], pb[:n], (rstart, rend)
         cap = n
 
 
@@ -412,44 +413,44 @@ def split_radius(radii, skin):
 
 
 @njit(cache=True)
-def carry_pair_history(n_tot, opa, opb, oback, oS, pa, pb, back, S):
-    """S[k] = the shear displacement the old list (opa, opb, oback, oS) held for the pair
-    (pa[k], pb[k]), 0 if none: both lists over the same rows (the grains were neither
-    reordered nor migrated in between) and in the global order, so each grain's pairs
-    as run grain are one short run of the new list. Each nonzero old entry is looked for
-    in the new run of its old run grain, and, when the two grains' key order has turned
-    since, in its partner's. No copy of the old list, no hash table. Returns the number
-    of nonzero old entries not found again."""
-    nstart = np.zeros(n_tot, np.int64)
-    nend = np.zeros(n_tot, np.int64)
-    prev = -1
-    for k in range(pa.size):
-        r = pb[k] if back[k] else pa[k]
-        if r != prev:
-            nstart[r] = k
-            prev = r
-        nend[r] = k + 1
-    lost = 0
-    for e in range(opa.size):
-        v = oS[e]
-        if v == 0.0:
-            continue
-        a = opa[e]
-        b = opb[e]
-        r = b if oback[e] else a
-        hit = False
-        for t in range(2):
-            for k in range(nstart[r], nend[r]):
-                if pa[k] == a and pb[k] == b:
-                    S[k] = v
-                    hit = True
-                    break
-            if hit:
-                break
-            r = a if r == b else b
-        if not hit:
-            lost += 1
-    return lost
+def carry_pair_history(ostart, oend, opa, opb, oS, nstart, nend, pa, pb, S):
+    """S[k] = the shear displacement the old list (opa, opb, oS, with grain i's run at
+    [ostart[i], oend[i])) held for the pair (pa[k], pb[k]), 0 if none: both lists over
+    the same rows (the grains were neither reordered nor migrated in between). Grain by
+    grain, its new run is walked beside its old one, usually the same pairs in the same
+    order; a pair not next in the old run is looked for in the whole run, then (the two
+    grains' key order has turned since) in its partner's. No copy of the old list, no
+    hash table. Returns the number of nonzero old entries not found again."""
+    nz = 0
+    for e in range(oS.size):
+        nz += oS[e] != 0.0
+    found = 0
+    for r in range(nstart.size):
+        e = ostart[r]
+        e1 = oend[r]
+        for k in range(nstart[r], nend[r]):
+            a = pa[k]
+            b = pb[k]
+            v = 0.0
+            if e < e1 and opa[e] == a and opb[e] == b:
+                v = oS[e]
+                e += 1
+            else:
+                hit = False
+                for f in range(ostart[r], e1):
+                    if opa[f] == a and opb[f] == b:
+                        v = oS[f]
+                        hit = True
+                        break
+                if not hit:
+                    q = b if a == r else a
+                    for f in range(ostart[q], oend[q]):
+                        if opa[f] == a and opb[f] == b:
+                            v = oS[f]
+                            break
+            S[k] = v
+            found += v != 0.0
+    return nz - found
 
 
 @njit(cache=True)
