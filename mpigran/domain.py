@@ -17,8 +17,8 @@ from .kernels import layout as K
 from .kernels.integrate import (open_step, close_step, walls_open, walls_close,
                                 rebuild_needed, N_EXT)
 from .kernels.loop import local_forces
-from .kernels.neighbors import (id_set, keys_touching, pack_rows, unpack_rows, histories_to,
-                                fill_holes)
+from .kernels.neighbors import (id_set, keys_touching, pack_rows, unpack_rows,
+                                leaving_histories, kept_rows, fill_holes)
 
 
 class World:
@@ -274,18 +274,20 @@ class StripDomain:
                       mine.size)
 
     # ---- migration and ghosts (at neighbour-list builds) -------------------------------
-    def migrate(self, e, history, aligned=False):
+    def migrate(self, e, history=None):
         """Send owned grains whose build position left the strip to their new owner,
-        with their shear histories (partner id, s) and audit accumulators. Returns the
-        history table extended by what the migrants brought. ``aligned``: the history is
-        ``e.history()`` of the current lists, so the histories leaving with a grain are
-        found from the lists' rows (``histories_to``) rather than by looking every key
-        up in a set of the migrants' ids."""
+        with their shear histories (partner id, s) and audit accumulators.
+
+        ``history`` None: the histories leaving with a grain are read from the current
+        lists' rows (``leaving_histories``) and the rest stay in the lists, to be
+        carried by rows (``engine.carry_pair_history``). Returns ((keys, s) the
+        migrants brought, kept): kept[o] is the new row of old owned row o, -1 if it
+        left. ``history`` given (a restart, a frictionless scene): the table of
+        (key, s) extended by what the migrants brought, and None."""
         g = e.grains
         n = g.n_own
         dest = self.owner(g.C[:n, K.XREF])
         away = dest != self.rank
-        keys, s = history
         far = away & ~np.isin(dest, [self.left, self.right, self.rank])
         if self.world.any(far.any()):
             bad = g.ids[:n][far]
@@ -293,22 +295,30 @@ class StripDomain:
             raise SimulationError(
                 f"step {e.step}: grain(s) {bad[:5].tolist()} moved farther than a strip "
                 "since the last neighbour-list build")
-        if aligned:
+        by_rows = history is None
+        if by_rows:
             drow = np.full(g.n_tot, -1, np.int64)
             drow[:n][away] = dest[away]
+            kept = kept_rows(~away, n)
+        else:
+            keys, s = history
+            kept = None
         out = {}
         for r in self.neighbours:
             sel = np.nonzero(dest == r)[0]
-            if aligned:
-                hk = histories_to(drow, r, e.pa, e.pb, e.S, e.wi, e.WS)
+            if by_rows:
+                hk, hs = leaving_histories(g.ids, e.walls.ids, drow, r, e.pa, e.pb, e.S,
+                                           e.wi, e.wk, e.WS)
             else:
-                hk = keys_touching(keys, id_set(g.ids[sel]))
+                m = keys_touching(keys, id_set(g.ids[sel]))
+                hk, hs = keys[m], s[m]
             out[r] = (g.ids[sel].copy(), g.G[sel].copy(), g.C[sel].copy(), e.F[sel].copy(),
-                      keys[hk], s[hk])
+                      hk, hs)
         nleave = int(away.sum())
         self.migrated += nleave
         if nleave:
-            # the leavers' rows are filled from the end (the storage order decides no bit)
+            # the leavers' rows are filled from the end (the storage order decides no
+            # bit; ``kept_rows`` gives the same moves)
             keep = ~away
             fill_holes(g.G, keep, n)
             fill_holes(g.C, keep, n)
@@ -316,7 +326,7 @@ class StripDomain:
             g.n_own = fill_holes(g.ids.reshape(-1, 1), keep, n)
         g.n_ghost = 0
         received = self._exchange(out)
-        allk, alls = [keys], [s]
+        allk, alls = ([], []) if by_rows else ([keys], [s])
         for ids, G, C, F, hk, hs in received:
             m = ids.size
             g.ensure_capacity(g.n_own + m)
@@ -330,7 +340,9 @@ class StripDomain:
             alls.append(hs)
         # a key may come twice (both grains' copies); they are equal and the history
         # table keeps one
-        return np.concatenate(allk), np.concatenate(alls)
+        keys_s = ((np.concatenate(allk), np.concatenate(alls)) if allk
+                  else (np.zeros(0, np.int64), np.zeros(0)))
+        return keys_s, kept
 
     def borders(self, e):
         """Choose the ghosts: owned grains that can be listed with a grain across a strip

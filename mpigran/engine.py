@@ -20,7 +20,7 @@ from .kernels.contact import affine_shear as _affine_shear
 from .kernels.neighbors import (find_pairs, split_radius, find_wall_pairs, owned_order,
                                 nonzero_history, carry_pair_history, carry_wall_history,
                                 history_table, lookup_history, max_jump2, id_set,
-                                lost_histories)
+                                lost_histories, row_maps, lookup_new_rows)
 
 
 def history_rows(ids, n, pa, pb, S, wi, wk, WS, wall_ids):
@@ -175,17 +175,14 @@ class Engine:
         g, w = self.grains, self.walls
         carry = None
         will_sort = self._unsorted + 1 >= SORT_EVERY
-        aligned = history is None
         if history is None:
-            if not self.frictional:
-                history = _NO_HISTORY
-            elif self.domain is None and not will_sort:
-                # the grains keep their rows: the old lists' histories are carried into
-                # the new lists run by run, both in the global order (no hash table)
-                carry = (self.pa, self.pb, self.runs, self.S, self.wi, self.wk, self.WS)
-                history = _NO_HISTORY
+            if self.frictional:
+                # the old lists' histories are carried into the new ones by rows, both
+                # lists in the global order (no hash table): the rows they were built on
+                carry = (self.pa, self.pb, self.runs, self.S, self.wi, self.wk, self.WS,
+                         g.ids[:g.n_tot].copy(), g.n_own)
             else:
-                history = self.history()
+                history = _NO_HISTORY
         if not from_refs:
             n = g.n_own
             jump = max_jump2(g.G, g.C, n, self.L) > self.prm[K.P_CELL] ** 2
@@ -204,15 +201,21 @@ class Engine:
             g.C[:n, K.YREF] = g.G[:n, K.Y]
             w.state[:, K.WYREF] = w.state[:, K.WY]
             w.state[:, K.WOFFREF] = w.state[:, K.WOFF]
+        kept = None
         if self.domain is not None:
-            history = self.domain.migrate(self, history, aligned and self.frictional)
+            history, kept = self.domain.migrate(self, history)
         self.ensure_force_capacity()
         self._unsorted += 1
         if will_sort:
             # F travels with its grains: it holds their energy audit, and their forces
             # matter when a rebuild is asked for between two advances
-            g.permute_owned(owned_order(g.C, g.ids, g.n_own, self.prm), self.F)
+            perm = owned_order(g.C, g.ids, g.n_own, self.prm)
+            g.permute_owned(perm, self.F)
             self._unsorted = 0
+            if carry is not None:
+                inv = np.empty(perm.size, np.int64)
+                inv[perm] = np.arange(perm.size)
+                kept = inv if kept is None else np.where(kept >= 0, inv[kept], -1)
         if self.domain is not None:
             self.domain.borders(self)
         self.ensure_force_capacity()
@@ -224,23 +227,10 @@ class Engine:
                                            self.L, w.radius, self.skin)
         self.S = np.zeros(self.pa.size)
         self.WS = np.zeros(self.wi.size)
-        keys, s = history
-        lost = 0
         if carry is not None:
-            opa, opb, (ostart, oend), oS, owi, owk, oWS = carry
-            lost = carry_pair_history(ostart, oend, opa, opb, oS, *self.runs, self.pa,
-                                      self.pb, self.S)
-            lost += carry_wall_history(w.ids, owi, owk, oWS, self.wi, self.wk, self.WS)
-        elif self.frictional and keys.size:
-            tk, ts = history_table(keys, s)
-            found = np.zeros(tk.size, np.bool_)
-            f1 = lookup_history(g.ids[self.pa], g.ids[self.pb], tk, ts, self.S, found)
-            f2 = lookup_history(g.ids[self.wi], w.ids[self.wk], tk, ts, self.WS, found)
-            lost = keys.size - f1 - f2
-            if self.domain is not None:
-                # a rank holds histories of pairs it no longer lists; those of pairs
-                # with an owned grain must all be found again
-                lost = lost_histories(tk, found, id_set(g.ids[:g.n_own]))
+            lost = self._carry(carry, kept, history)
+        else:
+            lost = self._look_up(history)
         if self.domain is not None and self.frictional:
             lost = int(self.domain.world.int_sum(np.array([lost]))[0])
         if lost:
@@ -250,6 +240,56 @@ class Engine:
                 "differed by more than the skin)"
                 + self._speed_note())
         self.rebuilds += 1
+
+    def _carry(self, carry, kept, arrived):
+        """Carry the old lists' histories into the new ones by rows (``kept``: each old
+        owned row's new row, None when no row moved), then give the grains that arrived
+        the histories they brought (``arrived``: keys and values). Returns the number of
+        histories of owned grains not found again."""
+        g, w = self.grains, self.walls
+        opa, opb, (ostart, oend), oS, owi, owk, oWS, old_ids, n_old_own = carry
+        if kept is None and old_ids.size == g.n_tot:
+            oldrow = newrow = np.zeros(0, np.int64)      # the same rows
+        else:
+            if kept is None:
+                kept = np.arange(n_old_own)
+            newrow, oldrow = row_maps(old_ids, n_old_own, kept, g.ids, g.n_tot)
+        n = g.n_own
+        lost = carry_pair_history(oldrow, newrow, n, ostart, oend, opa, opb, oS,
+                                  *self.runs, self.pa, self.pb, self.S)
+        lost += carry_wall_history(oldrow, newrow, n, owi, owk, oWS, self.wi, self.wk,
+                                   self.WS)
+        keys, s = arrived if arrived is not None else _NO_HISTORY
+        if keys.size:
+            # every history a migrant brought is of a grain owned here now, so it must
+            # be found in the new lists (most were carried already: equal values)
+            new = np.zeros(g.n_tot, np.bool_)
+            new[:n] = (oldrow[:n] < 0) | (oldrow[:n] >= n_old_own)
+            tk, ts = history_table(keys, s)
+            found = np.zeros(tk.size, np.bool_)
+            lookup_new_rows(new, g.ids, g.ids, self.pa, self.pb, tk, ts, self.S, found,
+                            False)
+            lookup_new_rows(new, g.ids, w.ids, self.wi, self.wk, tk, ts, self.WS, found,
+                            True)
+            lost += int(np.count_nonzero(tk != -1)) - int(np.count_nonzero(found))
+        return lost
+
+    def _look_up(self, history):
+        """Histories from a table of (key, s) (a restart; frictionless: none). Returns
+        the number of histories of owned grains not found again."""
+        g, w = self.grains, self.walls
+        keys, s = history
+        if not (self.frictional and keys.size):
+            return 0
+        tk, ts = history_table(keys, s)
+        found = np.zeros(tk.size, np.bool_)
+        f1 = lookup_history(g.ids[self.pa], g.ids[self.pb], tk, ts, self.S, found)
+        f2 = lookup_history(g.ids[self.wi], w.ids[self.wk], tk, ts, self.WS, found)
+        if self.domain is None:
+            return keys.size - f1 - f2
+        # a rank holds histories of pairs it no longer lists; those of pairs with an
+        # owned grain must all be found again
+        return lost_histories(tk, found, id_set(g.ids[:g.n_own]))
 
     def _speed_note(self):
         """The diagnosis of a grain that outran the lists: its speed against the skin."""

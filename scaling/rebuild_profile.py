@@ -42,9 +42,10 @@ def main():
     a = ap.parse_args()
     for name in ("max_jump2", "owned_order", "find_pairs", "find_wall_pairs",
                  "nonzero_history", "history_table", "lookup_history", "lost_histories",
-                 "carry_pair_history", "carry_wall_history"):
+                 "carry_pair_history", "carry_wall_history", "row_maps",
+                 "lookup_new_rows"):
         timed(E, name)
-    for name in ("histories_to", "fill_holes", "keys_touching"):
+    for name in ("leaving_histories", "kept_rows", "fill_holes", "keys_touching"):
         timed(D, name)
     timed(D.StripDomain, "migrate")
     timed(D.StripDomain, "borders")

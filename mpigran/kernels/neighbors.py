@@ -413,67 +413,223 @@ def split_radius(radii, skin):
 
 
 @njit(cache=True)
-def carry_pair_history(ostart, oend, opa, opb, oS, nstart, nend, pa, pb, S):
-    """S[k] = the shear displacement the old list (opa, opb, oS, with grain i's run at
-    [ostart[i], oend[i])) held for the pair (pa[k], pb[k]), 0 if none: both lists over
-    the same rows (the grains were neither reordered nor migrated in between). Grain by
-    grain, its new run is walked beside its old one, usually the same pairs in the same
-    order; a pair not next in the old run is looked for in the whole run, then (the two
-    grains' key order has turned since) in its partner's. No copy of the old list, no
-    hash table. Returns the number of nonzero old entries not found again."""
-    nz = 0
+def carry_pair_history(oldrow, newrow, n_own, ostart, oend, opa, opb, oS, nstart, nend,
+                       pa, pb, S):
+    """S[k] = the shear displacement the old list (opa, opb, oS, grain o's run at
+    [ostart[o], oend[o])) held for the pair (pa[k], pb[k]), 0 if none. The rows may have
+    changed between the lists (migration, reordering): ``oldrow`` gives each new row's
+    old row and ``newrow`` each old row's new one (-1 where the grain was, or is, not
+    here). Grain by grain, its new run is walked beside its old one, usually the same
+    pairs in the same order; a pair not next in the old run is looked for in the whole
+    run, then (the two grains' key order has turned since) in its partner's. No hash
+    table. Empty maps: the rows did not change. Returns the number of nonzero old
+    entries with a grain now among the first ``n_own`` rows (owned) that were not found
+    again."""
+    if oldrow.size == 0:
+        return _carry_pairs(oldrow, newrow, n_own, ostart, oend, opa, opb, oS, nstart,
+                            nend, pa, pb, S, True)
+    return _carry_pairs(oldrow, newrow, n_own, ostart, oend, opa, opb, oS, nstart, nend,
+                        pa, pb, S, False)
+
+
+@njit(cache=True, inline="always")
+def _carry_pairs(oldrow, newrow, n_own, ostart, oend, opa, opb, oS, nstart, nend, pa, pb,
+                 S, same):
+    need = 0
     for e in range(oS.size):
-        nz += oS[e] != 0.0
+        if oS[e] != 0.0:
+            if same:
+                need += 1
+                continue
+            a = newrow[opa[e]]
+            b = newrow[opb[e]]
+            if (a >= 0 and a < n_own) or (b >= 0 and b < n_own):
+                need += 1
     found = 0
     for r in range(nstart.size):
-        e = ostart[r]
-        e1 = oend[r]
+        o = r if same else oldrow[r]
+        if o < 0:
+            continue  # a grain new here: no pair of its was listed here
+        e = ostart[o]
+        e1 = oend[o]
         for k in range(nstart[r], nend[r]):
-            a = pa[k]
-            b = pb[k]
+            a = pa[k] if same else oldrow[pa[k]]
+            b = pb[k] if same else oldrow[pb[k]]
+            if a < 0 or b < 0:
+                continue
             v = 0.0
             if e < e1 and opa[e] == a and opb[e] == b:
                 v = oS[e]
                 e += 1
             else:
                 hit = False
-                for f in range(ostart[r], e1):
+                for f in range(ostart[o], e1):
                     if opa[f] == a and opb[f] == b:
                         v = oS[f]
                         hit = True
                         break
                 if not hit:
-                    q = b if a == r else a
+                    q = b if a == o else a
                     for f in range(ostart[q], oend[q]):
                         if opa[f] == a and opb[f] == b:
                             v = oS[f]
                             break
             S[k] = v
             found += v != 0.0
-    return nz - found
+    return need - found
 
 
 @njit(cache=True)
-def carry_wall_history(wids, owi, owk, oWS, wi, wk, WS):
-    """The same for the wall contacts, whose lists are both in (grain row, wall id)
-    order. Returns the number of nonzero old entries not found again."""
-    nz = 0
+def carry_wall_history(oldrow, newrow, n_own, owi, owk, oWS, wi, wk, WS):
+    """The same for the wall contacts: the old list is in (grain row, wall) order, so
+    each old row's wall contacts are one run (empty maps: the same rows). Returns the number of nonzero old entries
+    of a grain now owned that were not found again."""
+    same = oldrow.size == 0
+    n_old = n_own if same else newrow.size
+    ostart = np.zeros(n_old, np.int64)
+    oend = np.zeros(n_old, np.int64)
+    need = 0
     for e in range(owi.size):
-        if oWS[e] != 0.0:
-            nz += 1
+        o = owi[e]
+        if e == 0 or owi[e - 1] != o:
+            ostart[o] = e
+        oend[o] = e + 1
+        if oWS[e] != 0.0 and (same or (newrow[o] >= 0 and newrow[o] < n_own)):
+            need += 1
     found = 0
-    e = 0
     for t in range(wi.size):
-        i = wi[t]
-        w = wids[wk[t]]
-        while e < owi.size and (owi[e] < i or (owi[e] == i and wids[owk[e]] < w)):
-            e += 1
-        if e < owi.size and owi[e] == i and owk[e] == wk[t]:
-            if oWS[e] != 0.0:
+        o = wi[t] if same else oldrow[wi[t]]
+        if o < 0:
+            continue
+        for e in range(ostart[o], oend[o]):
+            if owk[e] == wk[t]:
                 WS[t] = oWS[e]
-                found += 1
-            e += 1
-    return nz - found
+                found += oWS[e] != 0.0
+                break
+    return need - found
+
+
+@njit(cache=True)
+def row_maps(old_ids, n_old_own, kept, ids, n_tot):
+    """(newrow, oldrow): each old row's new row and each new row's old one (-1: not
+    here). ``kept[o]`` is the new row of old owned row o that stayed owned (-1 if it
+    left); the other grains (arrivals, ghosts, grains that left but are ghosts now) are
+    matched by id through a hash of the new rows no kept grain holds."""
+    n_old = old_ids.size
+    newrow = np.full(n_old, -1, np.int64)
+    oldrow = np.full(n_tot, -1, np.int64)
+    for o in range(n_old_own):
+        r = kept[o]
+        if r >= 0:
+            newrow[o] = r
+            oldrow[r] = o
+    m = 0
+    for r in range(n_tot):
+        if oldrow[r] < 0:
+            m += 1
+    cap = 16
+    while cap < 2 * m:
+        cap *= 2
+    mask = cap - 1
+    tid = np.full(cap, -1, np.int64)
+    trow = np.empty(cap, np.int64)
+    for r in range(n_tot):
+        if oldrow[r] < 0:
+            h = _slot(ids[r], mask)
+            while tid[h] != -1:
+                h = (h + 1) & mask
+            tid[h] = ids[r]
+            trow[h] = r
+    for o in range(n_old):
+        if newrow[o] >= 0:
+            continue
+        v = old_ids[o]
+        h = _slot(v, mask)
+        while tid[h] != -1:
+            if tid[h] == v:
+                newrow[o] = trow[h]
+                oldrow[trow[h]] = o
+                break
+            h = (h + 1) & mask
+    return newrow, oldrow
+
+
+@njit(cache=True)
+def kept_rows(stay_mask, n):
+    """The new row of each of rows [0, n) under ``fill_holes`` with this mask (-1 for
+    the rows that leave): the same two pointers, moving nothing."""
+    out = np.full(n, -1, np.int64)
+    lo = 0
+    hi = n - 1
+    while True:
+        while lo <= hi and stay_mask[lo]:
+            out[lo] = lo
+            lo += 1
+        while hi >= lo and not stay_mask[hi]:
+            hi -= 1
+        if lo >= hi:
+            break
+        out[hi] = lo
+        lo += 1
+        hi -= 1
+    return out
+
+
+@njit(cache=True)
+def leaving_histories(ids, wids, dest, r, pa, pb, S, wi, wk, WS):
+    """(canonical pair key, s) of the histories that go with the grains migrating to
+    rank r: the nonzero entries touching a row whose ``dest`` is r (-1 for rows that
+    stay, and for ghosts)."""
+    n = 0
+    for k in range(pa.size):
+        if S[k] != 0.0 and (dest[pa[k]] == r or dest[pb[k]] == r):
+            n += 1
+    for k in range(wi.size):
+        if WS[k] != 0.0 and dest[wi[k]] == r:
+            n += 1
+    keys = np.empty(n, np.int64)
+    s = np.empty(n)
+    n = 0
+    for k in range(pa.size):
+        if S[k] != 0.0 and (dest[pa[k]] == r or dest[pb[k]] == r):
+            a = ids[pa[k]]
+            b = ids[pb[k]]
+            keys[n] = min(a, b) * KEY_SHIFT + max(a, b)
+            s[n] = S[k]
+            n += 1
+    for k in range(wi.size):
+        if WS[k] != 0.0 and dest[wi[k]] == r:
+            a = ids[wi[k]]
+            b = wids[wk[k]]
+            keys[n] = min(a, b) * KEY_SHIFT + max(a, b)
+            s[n] = WS[k]
+            n += 1
+    return keys, s
+
+
+@njit(cache=True)
+def lookup_new_rows(new, ids_a, ids_b, ra, rb, tk, ts, out, found, walls):
+    """``lookup_history`` for the listed pairs (rows ra, rb; ids through ids_a, ids_b)
+    with a grain whose row is marked in ``new`` (grains that arrived at this build);
+    the others keep their value. ``walls``: rb are walls, only ra is a grain's row.
+    Returns the number found."""
+    mask = tk.size - 1
+    nfound = 0
+    for k in range(ra.size):
+        if not (new[ra[k]] or (not walls and new[rb[k]])):
+            continue
+        a = ids_a[ra[k]]
+        b = ids_b[rb[k]]
+        key = min(a, b) * KEY_SHIFT + max(a, b)
+        h = _pair_slot(key, mask)
+        while tk[h] != -1:
+            if tk[h] == key:
+                out[k] = ts[h]
+                nfound += 1
+                found[h] = True
+                break
+            h = (h + 1) & mask
+    return nfound
 
 
 def owned_order(C, ids, n_own, prm):
@@ -598,32 +754,6 @@ def nonzero_history(ids, pa, pb, S, wi, wk, WS, wids):
             s[n] = WS[k]
             n += 1
     return keys, s
-
-
-@njit(cache=True)
-def histories_to(dest, r, pa, pb, S, wi, WS):
-    """Mask over the keys of ``nonzero_history`` (same lists, same order: nonzero pairs in
-    list order, then nonzero wall contacts) of the histories that touch a grain whose
-    row has ``dest`` r: those that go with the grains migrating to rank r. ``dest``: the
-    destination rank of every row (-1 for rows that stay or are ghosts)."""
-    n = 0
-    for k in range(pa.size):
-        if S[k] != 0.0:
-            n += 1
-    for k in range(wi.size):
-        if WS[k] != 0.0:
-            n += 1
-    out = np.zeros(n, np.bool_)
-    n = 0
-    for k in range(pa.size):
-        if S[k] != 0.0:
-            out[n] = dest[pa[k]] == r or dest[pb[k]] == r
-            n += 1
-    for k in range(wi.size):
-        if WS[k] != 0.0:
-            out[n] = dest[wi[k]] == r
-            n += 1
-    return out
 
 
 @njit(cache=True)
