@@ -130,6 +130,21 @@ def _piece(k, clo, chi, ncl, periodic):
     return 0, chi - ncl
 
 
+@njit(cache=True, inline="always")
+def _window(xi, yi, cut, cw, ncx, cx0, y0):
+    """The cells a grain at (xi, yi) with cutoff ``cut`` reaches: its global column gcp,
+    its local column lcp, the local columns [clo, chi] (unclipped), and its row ry
+    (clamped as ``order_keys`` clamps)."""
+    gcp = min(max(int(xi / cw), 0), ncx - 1)
+    lcp = gcp - cx0
+    if lcp < 0:
+        lcp += ncx
+    clo = lcp - (gcp - int(np.floor((xi - cut) / cw)))
+    chi = lcp + (int(np.floor((xi + cut) / cw)) - gcp)
+    ry = min(max(int(np.floor((yi - y0) / cw)), 0), 65535)
+    return gcp, lcp, clo, chi, ry
+
+
 @njit(cache=True)
 def _large_pairs(sx, sy, sr, big, ghost, korder, start, ncx, cw, cx0, ncl, row0, nrow,
                  L, y0, skin, rmax, periodic, tiny):
@@ -155,13 +170,7 @@ def _large_pairs(sx, sy, sr, big, ghost, korder, start, ncx, cw, cx0, ncl, row0,
                 continue  # a non-finite grain has no partner (the run stops on it)
             ri = sr[p] - skin
             cut = ri + rmax + skin + tiny
-            gcp = min(max(int(xi / cw), 0), ncx - 1)
-            lcp = gcp - cx0
-            if lcp < 0:
-                lcp += ncx
-            clo = lcp - (gcp - int(np.floor((xi - cut) / cw)))
-            chi = lcp + (int(np.floor((xi + cut) / cw)) - gcp)
-            ry = min(max(int(np.floor((yi - y0) / cw)), 0), 65535)
+            gcp, lcp, clo, chi, ry = _window(xi, yi, cut, cw, ncx, cx0, y0)
             rb = max(min(int(np.floor((yi - y0 - cut) / cw)), ry), row0)
             rt = min(max(int(np.floor((yi - y0 + cut) / cw)), ry), row0 + nrow - 1)
             for yy in range(rb, rt + 1):
@@ -273,16 +282,10 @@ def _scan_keyed(G, C, ids, n_own, n_tot, prm, skin, xo, width, periodic, rsplit,
             yi = sy[p]
             ri = sr[p] - skin
             cut = ri + rsplit + skin + tiny
-            gcp = min(max(int(xi / cw), 0), ncx - 1)
-            lcp = gcp - cx0
-            if lcp < 0:
-                lcp += ncx
-            clo = lcp - (gcp - int(np.floor((xi - cut) / cw)))
-            chi = lcp + (int(np.floor((xi + cut) / cw)) - gcp)
+            gcp, lcp, clo, chi, ry = _window(xi, yi, cut, cw, ncx, cx0, y0)
             if not periodic:
                 clo = max(clo, 0)
                 chi = min(chi, ncl - 1)
-            ry = min(max(int(np.floor((yi - y0) / cw)), 0), 65535)
             rt = min(max(int(np.floor((yi - y0 + cut) / cw)), ry), row0 + nrow - 1)
             if clo >= 0 and chi < ncl and (chi < wsplit or clo >= wsplit):
                 # no column wraps in the window: one run a row, in the grain's own row
