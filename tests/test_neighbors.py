@@ -236,3 +236,88 @@ def test_rebuild_needed_never_later_than_the_per_grain_test():
         if max(apart, to_wall) > SKIN:
             assert need
     assert 300 < asked < 2700          # both outcomes well represented
+
+
+# ---------------------------------------------------------------------------------------
+# the list on strips is the one-rank list, grain by grain (the rules of StripDomain)
+# ---------------------------------------------------------------------------------------
+def _strip_rows(C, G, P, rank, L, skin):
+    """The rows a rank of ``StripDomain`` holds: its owned grains (by reference x), then
+    the ghosts its neighbours send (grains within R_i + R_max + skin of an edge facing
+    it), and the x range it searches (``cell_range``)."""
+    rmax = G[:, K.R].max()
+    width = L / P
+    own_of = np.minimum((C[:, K.XREF] / width).astype(np.int64), P - 1)
+    rows = [np.flatnonzero(own_of == rank)]
+    for src in sorted({(rank - 1) % P, (rank + 1) % P} - {rank}):
+        lo, hi = src * width, (L if src == P - 1 else (src + 1) * width)
+        mine = np.flatnonzero(own_of == src)
+        reach = G[mine, K.R] + (rmax + skin + 1e-9 * (L + 1.0))
+        send = np.zeros(mine.size, bool)
+        if (src - 1) % P == rank:
+            send |= C[mine, K.XREF] - lo < reach
+        if (src + 1) % P == rank:
+            send |= hi - C[mine, K.XREF] < reach
+        rows.append(mine[send])
+    lo, hi = rank * width, (L if rank == P - 1 else (rank + 1) * width)
+    halo = 2 * rmax + skin
+    if (hi - lo) + 2 * halo >= L:
+        geometry = (0.0, L, True)
+    else:
+        geometry = (lo - halo, (hi - lo) + 2 * halo, False)
+    return np.concatenate(rows), rows[0].size, geometry
+
+
+def _partner_sequences(pa, pb, ids, n_own):
+    """Each owned grain's partner ids in list order: the order its forces are summed."""
+    out = {}
+    for a, b in zip(pa.tolist(), pb.tolist()):
+        if a < n_own:
+            out.setdefault(int(ids[a]), []).append(int(ids[b]))
+        if b < n_own:
+            out.setdefault(int(ids[b]), []).append(int(ids[a]))
+    return out
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_strips_sum_every_grain_in_the_one_rank_order(seed):
+    """Cut a box into 2, 3 and 4 strips as ``StripDomain`` does (each rank's own
+    ``split_radius``): every owned grain's partners come in the same sequence as in the
+    one-rank list, which is what makes its force sum bitwise the same. Some grains sit
+    exactly on cell boundaries and at x just below L."""
+    G, C, ids, prm, L = broad_packing(1200, seed)
+    n = ids.size
+    cw = L / int(L)
+    for i in range(0, n, 37):
+        C[i, K.XREF] = G[i, K.X] = cw * (i % int(L))
+    C[5, K.XREF] = G[5, K.X] = np.nextafter(L, 0.0)
+    pa, pb, _ = find_pairs(G, C, ids, n, n, prm, SKIN, 0.0, L, True,
+                           split_radius(G[:, K.R], SKIN))
+    want = _partner_sequences(pa, pb, ids, n)
+    for P in (2, 3, 4):
+        assert L / P >= prm[K.P_CELL]
+        for rank in range(P):
+            rows, n_own, (xo, width, periodic) = _strip_rows(C, G, P, rank, L, SKIN)
+            G2, C2, ids2 = G[rows], C[rows], ids[rows]
+            qa, qb, _ = find_pairs(G2, C2, ids2, n_own, rows.size, prm, SKIN, xo, width,
+                                   periodic, split_radius(G2[:n_own, K.R], SKIN))
+            got = _partner_sequences(qa, qb, ids2, n_own)
+            for gid in ids2[:n_own].tolist():
+                assert got.get(gid, []) == want.get(gid, []), (
+                    f"P={P} rank {rank}: grain {gid} sums {got.get(gid)} against "
+                    f"{want.get(gid)} on one rank")
+
+
+def test_kept_rows_is_the_map_of_fill_holes():
+    """``kept_rows`` predicts where ``fill_holes`` puts each staying row (the migration
+    hands that map to the history carry)."""
+    from mpigran.kernels.neighbors import kept_rows, fill_holes
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        n = int(rng.integers(0, 40))
+        stay = rng.uniform(size=n) < rng.uniform()
+        A = np.arange(n, dtype=np.int64).reshape(-1, 1).copy()
+        m = fill_holes(A, stay, n)
+        want = np.full(n, -1)
+        want[A[:m, 0]] = np.arange(m)
+        assert m == stay.sum() and np.array_equal(kept_rows(stay, n), want)

@@ -62,6 +62,32 @@ def test_two_ranks_equal_one(tmp_path_factory, shear):
 
 
 @pytest.mark.mpi(min_size=2)
+def test_two_ranks_sorting_at_every_build_equal_one(tmp_path_factory, monkeypatch):
+    """The two ranks re-sort their grains at every build (``engine.SORT_EVERY`` = 1), so
+    every rebuild carries the histories through maps composed of the migration's kept
+    rows and the sort's permutation; the one-rank run keeps the default schedule. Both
+    give the same bits."""
+    import mpigran.engine as engine_mod
+    w = world()
+    assert w.size == 2, "launch with the project's own mpiexec -n 2"
+    base = w.bcast(str(tmp_path_factory.mktemp("sort1")) if w.root else None)
+    scene = sheared_layer("shear_cvbc")
+    monkeypatch.setattr(engine_mod, "SORT_EVERY", 1)
+    par = _run(scene, os.path.join(base, "par"), w)
+    moved = int(w.int_sum([par.engine.domain.migrated])[0])
+    assert moved > 20 and par.engine.rebuilds > 20
+    monkeypatch.undo()
+    problem = None
+    if w.root:
+        _run(scene, os.path.join(base, "ser"), self_world())
+        bad = _differences(open_run(os.path.join(base, "ser")),
+                           open_run(os.path.join(base, "par")))
+        problem = ", ".join(bad) or None
+    problem = w.bcast(problem)
+    assert problem is None, f"two ranks sorting at every build differ from one in {problem}"
+
+
+@pytest.mark.mpi(min_size=2)
 def test_static_protocol_two_ranks_equal_one(tmp_path_factory):
     """Compaction, relaxation and the step strain (its affine step and the forces of
     the sheared state computed at once) give one rank's bits, G included."""
