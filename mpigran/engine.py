@@ -18,7 +18,7 @@ from .kernels.loop import advance as _advance, local_forces, set_wall_forces, RE
 from .kernels.integrate import close_step
 from .kernels.contact import affine_shear as _affine_shear
 from .kernels.neighbors import (find_pairs, split_radius, find_wall_pairs, owned_order,
-                                nonzero_history, carry_pair_history, carry_wall_history,
+                                carry_pair_history, carry_wall_history,
                                 history_table, lookup_history, max_jump2, id_set,
                                 lost_histories, row_maps, lookup_new_rows)
 
@@ -138,13 +138,6 @@ class Engine:
         return self.step * self.dt
 
     # ---- neighbour lists -----------------------------------------------------------
-    def history(self):
-        """(canonical pair key, s) of every contact with a shear displacement (walls
-        included): the form in which history survives rebuilds and migration."""
-        g = self.grains
-        return nonzero_history(g.ids, self.pa, self.pb, self.S, self.wi, self.wk, self.WS,
-                               self.walls.ids)
-
     def history_rows(self):
         """One row per (owned grain, partner) copy: (owner id, partner id, s), sorted."""
         g = self.grains

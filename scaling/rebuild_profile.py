@@ -41,7 +41,7 @@ def main():
     ap.add_argument("--set", action="append", default=[])
     a = ap.parse_args()
     for name in ("max_jump2", "owned_order", "find_pairs", "find_wall_pairs",
-                 "nonzero_history", "history_table", "lookup_history", "lost_histories",
+                 "history_table", "lookup_history", "lost_histories",
                  "carry_pair_history", "carry_wall_history", "row_maps",
                  "lookup_new_rows"):
         timed(E, name)

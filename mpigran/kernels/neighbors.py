@@ -730,36 +730,6 @@ def _wall_pairs(G, C, n_own, wgx, wstart, wids, Wst, L, rw, skin, wi, wk):
 
 
 @njit(cache=True)
-def nonzero_history(ids, pa, pb, S, wi, wk, WS, wids):
-    """(canonical pair key, s) of every contact that carries a shear displacement."""
-    n = 0
-    for k in range(pa.size):
-        if S[k] != 0.0:
-            n += 1
-    for k in range(wi.size):
-        if WS[k] != 0.0:
-            n += 1
-    keys = np.empty(n, np.int64)
-    s = np.empty(n)
-    n = 0
-    for k in range(pa.size):
-        if S[k] != 0.0:
-            a = ids[pa[k]]
-            b = ids[pb[k]]
-            keys[n] = min(a, b) * KEY_SHIFT + max(a, b)
-            s[n] = S[k]
-            n += 1
-    for k in range(wi.size):
-        if WS[k] != 0.0:
-            a = ids[wi[k]]
-            b = wids[wk[k]]
-            keys[n] = min(a, b) * KEY_SHIFT + max(a, b)
-            s[n] = WS[k]
-            n += 1
-    return keys, s
-
-
-@njit(cache=True)
 def fill_holes(A, stay_mask, n):
     """Compact rows [0, n) of A onto the rows whose mask is set, moving rows from the
     end into the holes (the storage order is free: no bit depends on it). Returns the
