@@ -48,6 +48,29 @@ def test_nu_c_of_size_width_and_extrapolation():
     assert abs(ext["lambda"] - 1.0) < 0.5, ext
 
 
+def test_seeds_sharing_a_bracket_do_not_pin_the_extrapolation():
+    """When all seeds fall in one bracket (as at 96 and 192 in the ledger), the sem of
+    their midpoints is rounding noise (~1e-12). Each size's
+    error must still carry the grid's resolution, step / sqrt(12): then nu_c(inf) comes
+    with an uncertainty of that order and lies within it of the truth, instead of a fit
+    forced through the midpoints of the largest sizes."""
+    rows = []
+    grid = np.round(np.arange(0.76, 0.86 + 1e-9, STEP), 6)
+    for L in (12, 24, 48, 96, 192):
+        for seed in (1, 2, 3):
+            jump = NU_INF - C / L + seed * 1e-6          # the seeds agree to the grid
+            rows += [{"mu": 0.5, "count": L * L, "size": f"{L}x{L}", "seed": seed,
+                      "nu": float(nu), "Z": 0.0 if nu < jump else 3.4, "N": 0.0,
+                      "G": 0.0} for nu in grid]
+    res = finite_size(rows, {})[0.5]
+    big = res["sizes"][192]
+    assert big["width"] < 1e-9 and big["seed_jump_sem"] < 1e-9      # one shared bracket
+    assert abs(big["resolution"] - STEP / np.sqrt(12.0)) < 1e-9
+    ext = res["extrapolation"]["seeds"]
+    assert ext["nu_inf_err"] > 0.2 * STEP / np.sqrt(12.0), ext
+    assert abs(ext["nu_inf"] - NU_INF) <= 3 * max(ext["nu_inf_err"], STEP / np.sqrt(12.0))
+
+
 def test_extrapolation_with_few_sizes_bounds_lambda():
     L = np.array([24, 48, 96])
     y = NU_INF - C / L

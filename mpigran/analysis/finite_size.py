@@ -57,8 +57,13 @@ def size_entry(rows, fit_entry=None):
     jumps = seed_jumps(rows)
     mids = np.array([0.5 * (a + b) for a, b in jumps.values()
                      if np.isfinite(a) and np.isfinite(b)])
+    widths = np.array([b - a for a, b in jumps.values() if np.isfinite(a) and np.isfinite(b)])
     e = {"seeds": len(jumps), "points": len(rows),
          "seed_jumps": {int(s): list(v) for s, v in jumps.items()},
+         # a jump is known to within its bracket: the sampled grid's step, uniform
+         # across it, which no number of seeds sharing the grid averages away
+         "resolution": (float(widths.mean() / math.sqrt(12.0)) if widths.size
+                        else float("nan")),
          "width": float(mids.max() - mids.min()) if mids.size >= 2 else float("nan"),
          "seed_jump_mean": float(mids.mean()) if mids.size else float("nan"),
          "seed_jump_sem": (float(mids.std(ddof=1) / math.sqrt(mids.size))
@@ -150,6 +155,12 @@ def extrapolate(L, nu_c, err=None, lam=None):
     return out
 
 
+def _with_resolution(err, res):
+    """An error combined with the grid's resolution; either may be missing (nan)."""
+    parts = [x for x in (err, res) if np.isfinite(x)]
+    return float(math.hypot(*parts)) if parts else float("nan")
+
+
 def finite_size(rows, fits, bands=None):
     """{mu: {"sizes": {L: size_entry}, "extrapolation": {form: extrapolate(...)}}} from
     the static rows (``static_table``) and their fits (``static_fits``); with ``bands``
@@ -168,6 +179,10 @@ def finite_size(rows, fits, bands=None):
                             bulk_seed_jumps={s: list(v) for s, v in per.items()})
         ext = {}
         Ls = sorted(sizes)
+        # every size's error includes its grid's resolution (``size_entry``): seeds
+        # that share one bracket have a sem of rounding noise, which would otherwise
+        # pin the fit to that size
+        res = [sizes[L]["resolution"] for L in Ls]
         for form, key in (("jump", "nu_c"), ("power", "nu_c"), ("seeds", None),
                           ("bulk", None)):
             if form in ("seeds", "bulk"):
@@ -177,6 +192,7 @@ def finite_size(rows, fits, bands=None):
             else:
                 y = [sizes[L].get(form, {}).get(key, float("nan")) for L in Ls]
                 e = [sizes[L].get(form, {}).get("nu_c_boot", float("nan")) for L in Ls]
+            e = [_with_resolution(x, r) for x, r in zip(e, res)]
             ext[form] = extrapolate(Ls, y, e)
         out[mu] = {"sizes": sizes, "extrapolation": ext}
     return out
