@@ -87,26 +87,34 @@ def pair_forces_frictional(G, F, pa, pb, S, prm, dth, A):
         rs = G[a, R] + G[b, R]
         d2 = dx * dx + dy * dy
         if d2 >= rs * rs:
-            s = S[k]
-            if s != 0.0:
-                if A is not None:
+            if A is not None:
+                s = S[k]
+                if s != 0.0:
                     inv = 1.0 / np.sqrt(d2)
                     vt = ((G[a, VY] - G[b, VY]) * dx - (G[a, VX] - G[b, VX]) * dy) * inv \
                         - (G[a, R] * G[a, W] + G[b, R] * G[b, W])
                     A[a, FOPEN] += _opening_loss(s, vt, ks, dth)
-                S[k] = 0.0
+            # a store without the load and test before it (a few % of the loop)
+            S[k] = 0.0
             continue
+        # the dashpot force and the tangential velocity from the unnormalised normal
+        # (dx, dy), so that they are formed while the root and the division run: the
+        # loop is bound by the latency of one pair's chain (root, division, force,
+        # Coulomb clamp), and this takes two multiplications off it (the pair loop 8-12%
+        # faster on an AMD EPYC, docs/BENCHMARKS.md)
+        dvx = G[a, VX] - G[b, VX]
+        dvy = G[a, VY] - G[b, VY]
+        cn = gam / (G[a, IM] + G[b, IM]) * (dvx * dx + dvy * dy)
+        ct = dvy * dx - dvx * dy
+        spin = G[a, R] * G[a, W] + G[b, R] * G[b, W]
         d = np.sqrt(d2)
         inv = 1.0 / d
         nx = dx * inv
         ny = dy * inv
-        dvx = G[a, VX] - G[b, VX]
-        dvy = G[a, VY] - G[b, VY]
-        vn = dvx * nx + dvy * ny
-        vt = dvy * nx - dvx * ny - (G[a, R] * G[a, W] + G[b, R] * G[b, W])
-        meff = 1.0 / (G[a, IM] + G[b, IM])
+        vt = ct * inv - spin
+        fd = cn * inv
         # max(): the optional clamp of attraction without a branch
-        fn = max(kn * (rs - d) - gam * meff * vn, fmin)
+        fn = max(kn * (rs - d) - fd, fmin)
         s, ft, loss = _tangential(S[k], vt, fn, ks, muk, dth)
         S[k] = s
         fx = fn * nx - ft * ny
@@ -115,7 +123,6 @@ def pair_forces_frictional(G, F, pa, pb, S, prm, dth, A):
         F[a, FY] += fy
         F[a, TQ] += ft
         if A is not None:
-            fd = gam * meff * vn
             A[a, FDX] -= fd * nx
             A[a, FDY] -= fd * ny
             A[a, FFRIC] += loss
@@ -150,20 +157,22 @@ def pair_forces_frictionless(G, F, pa, pb, prm, A):
         rs = G[a, R] + G[b, R]
         d2 = dx * dx + dy * dy
         touch = d2 < rs * rs
+        # the dashpot from the unnormalised normal, as in the frictional loop
+        cn = gam / (G[a, IM] + G[b, IM]) * ((G[a, VX] - G[b, VX]) * dx
+                                            + (G[a, VY] - G[b, VY]) * dy)
         d = np.sqrt(d2)
         inv = 1.0 / d
         nx = dx * inv
         ny = dy * inv
-        vn = (G[a, VX] - G[b, VX]) * nx + (G[a, VY] - G[b, VY]) * ny
-        meff = 1.0 / (G[a, IM] + G[b, IM])
-        fn = max(kn * (rs - d) - gam * meff * vn, fmin)
+        fd = cn * inv
+        fn = max(kn * (rs - d) - fd, fmin)
         fn = fn if touch else 0.0
         fx = fn * nx
         fy = fn * ny
         F[a, FX] += fx
         F[a, FY] += fy
         if A is not None:
-            fd = gam * meff * vn if touch else 0.0
+            fd = fd if touch else 0.0
             A[a, FDX] -= fd * nx
             A[a, FDY] -= fd * ny
             A[b, FDX] += fd * nx
