@@ -138,11 +138,12 @@ def pair_forces_frictionless(G, F, pa, pb, prm, A):
     """mu = 0 or k_s = 0: no tangential force, no spin, no history. ``A`` as in
     ``pair_forces_frictional``.
 
-    Branch-free: a listed pair that does not touch (about 30% of them, unpredictably)
-    computes the contact law like the others and adds a zero force (8% faster at 10^4
-    grains than skipping it; the frictional loop, with more to compute and a history to
-    reset, is faster with the branch). A non-touching listed pair has d >= R_a + R_b > 0,
-    so its law is finite, and adding 0 changes no sum."""
+    A listed pair that does not touch (about 30% of them, unpredictably) is skipped by a
+    branch. Which is faster depends on the CPU: on the Intel Xeon of docs/BENCHMARKS.md a
+    branch-free loop (the law computed for every pair, a zero force added) was 8%
+    faster at 10^4 grains; on the AMD EPYC (Zen 1) the branch is 7-9% faster at 10^4 and
+    10^5 with the dashpot off the root's chain (paired A/B in one process), as it is for
+    the frictional loop on both."""
     kn = prm[P_KN]
     gam = prm[P_GAMMA]
     fmin = 0.0 if prm[P_CLAMP] != 0.0 else -np.inf
@@ -156,7 +157,8 @@ def pair_forces_frictionless(G, F, pa, pb, prm, A):
         dy = G[a, Y] - G[b, Y]
         rs = G[a, R] + G[b, R]
         d2 = dx * dx + dy * dy
-        touch = d2 < rs * rs
+        if d2 >= rs * rs:
+            continue
         # the dashpot from the unnormalised normal, as in the frictional loop
         cn = gam / (G[a, IM] + G[b, IM]) * ((G[a, VX] - G[b, VX]) * dx
                                             + (G[a, VY] - G[b, VY]) * dy)
@@ -166,13 +168,11 @@ def pair_forces_frictionless(G, F, pa, pb, prm, A):
         ny = dy * inv
         fd = cn * inv
         fn = max(kn * (rs - d) - fd, fmin)
-        fn = fn if touch else 0.0
         fx = fn * nx
         fy = fn * ny
         F[a, FX] += fx
         F[a, FY] += fy
         if A is not None:
-            fd = fd if touch else 0.0
             A[a, FDX] -= fd * nx
             A[a, FDY] -= fd * ny
             A[b, FDX] += fd * nx
