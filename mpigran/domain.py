@@ -312,7 +312,7 @@ class StripDomain:
             else:
                 m = keys_touching(keys, id_set(g.ids[sel]))
                 hk, hs = keys[m], s[m]
-            out[r] = (g.ids[sel].copy(), g.G[sel].copy(), g.C[sel].copy(), e.F[sel].copy(),
+            out[r] = (g.ids[sel].copy(), g.G[sel].copy(), g.C[sel].copy(), e.force_rows(sel),
                       hk, hs)
         nleave = int(away.sum())
         self.migrated += nleave
@@ -323,6 +323,7 @@ class StripDomain:
             fill_holes(g.G, keep, n)
             fill_holes(g.C, keep, n)
             fill_holes(e.F, keep, n)
+            fill_holes(e.A, keep, n)
             g.n_own = fill_holes(g.ids.reshape(-1, 1), keep, n)
         g.n_ghost = 0
         received = self._exchange(out)
@@ -333,7 +334,7 @@ class StripDomain:
             e.ensure_force_capacity()
             g.G[g.n_own:g.n_own + m] = G
             g.C[g.n_own:g.n_own + m] = C
-            e.F[g.n_own:g.n_own + m] = F
+            e.put_force_rows(g.n_own, F)
             g.ids[g.n_own:g.n_own + m] = ids
             g.n_own += m
             allk.append(hk)

@@ -115,6 +115,7 @@ class Engine:
         self.S = np.zeros(0)
         self.WS = np.zeros(0)
         self.F = np.zeros((grains.ids.size, K.NF))
+        self.A = np.zeros((grains.ids.size, K.NA))
         # radii never change: the neighbour search's split into small and large grains
         # is chosen once (it changes the cost of a search, never the list)
         self._rsplit = split_radius(grains.col(K.R), self.skin)
@@ -150,7 +151,7 @@ class Engine:
         g = self.grains
         n = g.n_own
         return {"ids": g.ids[:g.n_tot].copy(), "n_own": n, "G": g.G[:n].copy(),
-                "C": g.C[:n].copy(), "F": self.F[:n].copy(), "pa": self.pa.copy(),
+                "C": g.C[:n].copy(), "F": self.force_rows(slice(0, n)), "pa": self.pa.copy(),
                 "pb": self.pb.copy(), "S": self.S.copy(), "wi": self.wi.copy(),
                 "wk": self.wk.copy(), "WS": self.WS.copy(),
                 "walls": self.walls.state.copy(), "step": self.step,
@@ -200,10 +201,10 @@ class Engine:
         self.ensure_force_capacity()
         self._unsorted += 1
         if will_sort:
-            # F travels with its grains: it holds their energy audit, and their forces
-            # matter when a rebuild is asked for between two advances
+            # F and A travel with their grains: A holds their energy audit, and their
+            # forces matter when a rebuild is asked for between two advances
             perm = owned_order(g.C, g.ids, g.n_own, self.prm)
-            g.permute_owned(perm, self.F)
+            g.permute_owned(perm, self.F, self.A)
             self._unsorted = 0
             if carry is not None:
                 inv = np.empty(perm.size, np.int64)
@@ -302,12 +303,26 @@ class Engine:
             F = np.zeros((cap, K.NF))
             F[:self.F.shape[0]] = self.F
             self.F = F
+            A = np.zeros((cap, K.NA))
+            A[:self.A.shape[0]] = self.A
+            self.A = A
+
+    def force_rows(self, sel):
+        """Rows ``sel`` of F and A as one row of eight (``layout.N_FORCE_ROW``), for
+        checkpoints and migration (a copy)."""
+        return np.concatenate([self.F[sel, :3], self.A[sel]], axis=1)
+
+    def put_force_rows(self, lo, rows):
+        """Store rows of eight (``force_rows``) at rows lo, lo + 1, ... of F and A."""
+        m = rows.shape[0]
+        self.F[lo:lo + m, :3] = rows[:, :3]
+        self.A[lo:lo + m] = rows[:, 3:]
 
     # ---- stepping ------------------------------------------------------------------
     @property
     def audit_rows(self):
         """What the force kernels take as their audit argument ``A``."""
-        return self.F if self.audit else None
+        return self.A if self.audit else None
 
     def forces(self, advance_history=True):
         g, w = self.grains, self.walls

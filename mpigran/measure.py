@@ -36,9 +36,9 @@ def energies(engine, world):
     ke = world.exact_sum(kinetic(g.G, g.C, g.n_own))
     el = world.exact_sum(contacts_cache[5])
     n = g.n_own
-    F, C = engine.F, g.C
-    losses = [world.exact_sum(F[:n, K.A_DAMP]), world.exact_sum(F[:n, K.A_FRIC]),
-              world.exact_sum(C[:n, K.A_VISC]), world.exact_sum(F[:n, K.A_OPEN])]
+    A, C = engine.A, g.C
+    losses = [world.exact_sum(A[:n, K.A_DAMP]), world.exact_sum(A[:n, K.A_FRIC]),
+              world.exact_sum(C[:n, K.A_VISC]), world.exact_sum(A[:n, K.A_OPEN])]
     return (ke, el, *losses), contacts_cache
 
 

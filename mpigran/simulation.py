@@ -265,7 +265,7 @@ class Simulation:
         e = self.engine
         # forces of the checkpointed (synchronised) state, placed by id
         pos = np.searchsorted(g["ids"], e.grains.ids[:e.grains.n_own])
-        e.F[:e.grains.n_own] = F_by_id[pos]
+        e.put_force_rows(0, F_by_id[pos])
         e.step = int(attrs["step"])
         e.rebuilds = int(attrs["rebuilds"])
         e.prm[K.P_VISC] = float(attrs["damping"])
@@ -430,7 +430,7 @@ class Simulation:
         if saved is None:
             g = e.grains
             n = g.n_own
-            ids, G, C, F = g.ids[:n], g.G[:n], g.C[:n], e.F[:n]
+            ids, G, C, F = g.ids[:n], g.G[:n], g.C[:n], e.force_rows(slice(0, n))
             hi, hj, hs = e.history_rows()
         else:
             n = saved["n_own"]

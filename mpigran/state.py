@@ -43,13 +43,14 @@ class Grains:
     def ccol(self, c):
         return self.C[:self.n_own, c]
 
-    def permute_owned(self, perm, F=None):
-        """Reorder the owned grains (and the force store F with them)."""
+    def permute_owned(self, perm, *stores):
+        """Reorder the owned grains (and the engine's per-grain stores, F and A, with
+        them)."""
         from .kernels.neighbors import permute_rows
         permute_rows(self.G, perm)
         permute_rows(self.C, perm)
-        if F is not None:
-            permute_rows(F, perm)
+        for X in stores:
+            permute_rows(X, perm)
         self.ids[:self.n_own] = self.ids[perm]
 
 

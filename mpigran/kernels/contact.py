@@ -11,7 +11,6 @@ import numpy as np
 from numba import njit
 
 from .layout import (X, Y, VX, VY, W, R, IM, FX, FY, TQ, FDX, FDY, FDAMP, FFRIC, FOPEN,
-                     N_STEP_ACC,
                      WY, WVX, WVY, WOFF, P_KN, P_KS, P_GAMMA, P_MU, P_CLAMP,
                      P_DT, P_L, P_WALLR)
 from .exact import fix_add
@@ -56,18 +55,23 @@ def _opening_loss(s, vt, ks, dt):
 
 
 @njit(cache=True, error_model="numpy")
-def clear_forces(F, lo, n):
-    """Clear the per-step accumulators (not the cumulative audit) of rows [lo, n)."""
+def clear_forces(F, A, lo, n):
+    """Clear the per-step accumulators of rows [lo, n): F's, and the dashpot columns of
+    the audit rows ``A`` (None: compiled without)."""
     for i in range(lo, n):
-        for c in range(N_STEP_ACC):
-            F[i, c] = 0.0
+        F[i, FX] = 0.0
+        F[i, FY] = 0.0
+        F[i, TQ] = 0.0
+        if A is not None:
+            A[i, FDX] = 0.0
+            A[i, FDY] = 0.0
 
 
 @njit(cache=True, error_model="numpy")
 def pair_forces_frictional(G, F, pa, pb, S, prm, dth, A):
     """Forces of the listed pairs, added to both grains. ``dth``: the time by which the
     shear histories advance (dt; 0 to evaluate the current state, as LAMMPS's setup
-    does). ``A``: the force rows again, to accumulate the energy audit — each grain's
+    does). ``A``: the audit rows (``layout``), to accumulate the energy audit — each grain's
     dashpot force (the integrator books its work over the step), and each pair's slip
     and opening losses on its lower-id grain, so that every pair is counted once on any
     number of ranks — or None: numba compiles a loop without the audit."""

@@ -112,9 +112,8 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None, ext=None):
     A fused pass leaves the owned rows' per-step accumulators cleared for the next force
     evaluation (the totals are spent by then): one pass over F less per step.
 
-    ``A``: ``F`` when the force kernels accumulate the energy audit, or None: then the
-    dashpot columns FDX, FDY stay zero (cleared once by the first force evaluation of
-    an advance) and numba compiles a pass that neither books nor clears them."""
+    ``A``: the audit rows when the force kernels accumulate the energy audit, or None:
+    numba then compiles a pass that neither books nor clears them."""
     h = 0.5 * prm[P_DT]
     dt = prm[P_DT]
     L = prm[P_L]

@@ -20,10 +20,11 @@ def local_forces(G, F, n_tot, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frict
                  dth, A, clear_from=0):
     """Pair and wall-contact forces of this rank; leaves the wall totals of this rank in
     the fixed-point accumulators ``accs``. ``dth``: how far the shear histories advance
-    (dt, or 0); ``A``: ``F`` to accumulate the energy audit, or None (compiled without).
+    (dt, or 0); ``A``: the audit rows to accumulate the energy audit in, or None
+    (compiled without).
     ``clear_from``: the first row whose accumulators need clearing (n_own after a fused
     ``close_step``, which leaves the owned rows cleared; 0 otherwise)."""
-    clear_forces(F, clear_from, n_tot)
+    clear_forces(F, A, clear_from, n_tot)
     if frictional:
         pair_forces_frictional(G, F, pa, pb, S, prm, dth, A)
     else:
@@ -46,7 +47,7 @@ def advance(G, F, C, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictio
             nsteps, phase, A):
     """Advance ``nsteps`` whole steps from a synchronised state (phase 0) or from a state
     drifted and rebuilt but awaiting its forces (phase 1). Stops early, drifted, when the
-    lists may miss a contact (``rebuild_needed``). ``A``: ``F``, or None for a loop
+    lists may miss a contact (``rebuild_needed``). ``A``: the audit rows, or None for a loop
     without the energy audit. Returns (steps completed, DONE or REBUILD)."""
     done = 0
     if nsteps <= 0:

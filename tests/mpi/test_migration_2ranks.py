@@ -316,11 +316,11 @@ def test_sliding_contact_across_edge_keeps_history():
 
 
 def _gather_column(e, col):
-    """{id: F[:, col]} (a per-grain audit column) of the owned grains of every rank."""
+    """{id: A[:, col]} (a per-grain audit column) of the owned grains of every rank."""
     g = e.grains
     n = g.n_own
     out = {}
-    for ids, v in world().comm.allgather((g.ids[:n].copy(), e.F[:n, col].copy())):
+    for ids, v in world().comm.allgather((g.ids[:n].copy(), e.A[:n, col].copy())):
         out.update({int(i): float(x) for i, x in zip(ids, v)})
     return out
 
