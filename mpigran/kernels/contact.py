@@ -56,15 +56,21 @@ def _opening_loss(s, vt, ks, dt):
 
 @njit(cache=True, error_model="numpy")
 def clear_forces(F, A, lo, n):
-    """Clear the per-step accumulators of rows [lo, n): F's, and the dashpot columns of
-    the audit rows ``A`` (None: compiled without)."""
+    """Clear the per-step accumulators of rows [lo, n) (``clear_row``)."""
     for i in range(lo, n):
-        F[i, FX] = 0.0
-        F[i, FY] = 0.0
-        F[i, TQ] = 0.0
-        if A is not None:
-            A[i, FDX] = 0.0
-            A[i, FDY] = 0.0
+        clear_row(F, A, i)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def clear_row(F, A, i):
+    """Clear row i's per-step accumulators: F's, and the dashpot columns of the audit
+    rows ``A`` (None: compiled without)."""
+    F[i, FX] = 0.0
+    F[i, FY] = 0.0
+    F[i, TQ] = 0.0
+    if A is not None:
+        A[i, FDX] = 0.0
+        A[i, FDY] = 0.0
 
 
 @njit(cache=True, error_model="numpy")

@@ -13,6 +13,7 @@ from .layout import (X, Y, VX, VY, W, R, IM, II, FX, FY, TQ, FDX, FDY, A_DAMP, M
                      YREF, A_VISC, P_DT, P_L, P_VISC,
                      WY, WVX, WVY, WOFF, WMASS, WMODE, WNSTRESS, WFX, WFY, WYREF, WOFFREF,
                      WWORK, FREE_X, CFBC)
+from .contact import clear_row
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -171,12 +172,7 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None, ext=None):
             x0, x1, y0, y1, m2 = _extend(x0, x1, y0, y1, m2, ddx, ddy)
             if frictional:
                 w = w + h * tq * ii
-            F[i, FX] = 0.0
-            F[i, FY] = 0.0
-            F[i, TQ] = 0.0
-            if A is not None:
-                A[i, FDX] = 0.0
-                A[i, FDY] = 0.0
+            clear_row(F, A, i)
         G[i, VX] = vx
         G[i, VY] = vy
         if frictional:
