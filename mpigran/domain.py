@@ -312,8 +312,8 @@ class StripDomain:
             else:
                 m = keys_touching(keys, id_set(g.ids[sel]))
                 hk, hs = keys[m], s[m]
-            out[r] = (g.ids[sel].copy(), g.G[sel].copy(), g.C[sel].copy(), e.force_rows(sel),
-                      hk, hs)
+            out[r] = (g.ids[sel].copy(), g.G[sel].copy(), g.C[sel].copy(),
+                      e.force_rows(sel), hk, hs)
         nleave = int(away.sum())
         self.migrated += nleave
         if nleave:

@@ -65,7 +65,8 @@ def main():
     a = ap.parse_args()
     tmp = tempfile.mkdtemp(prefix="paired_ab_")
     try:
-        shutil.copytree(os.path.join(a.old_tree, "mpigran"), os.path.join(tmp, "mpigran_old"))
+        shutil.copytree(os.path.join(a.old_tree, "mpigran"),
+                        os.path.join(tmp, "mpigran_old"))
         sys.path.insert(0, tmp)
         old, n = engine("mpigran_old", a.scene, a.set, a.warmup)
         new, _ = engine("mpigran", a.scene, a.set, a.warmup)

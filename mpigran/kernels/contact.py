@@ -77,10 +77,10 @@ def clear_row(F, A, i):
 def pair_forces_frictional(G, F, pa, pb, S, prm, dth, A):
     """Forces of the listed pairs, added to both grains. ``dth``: the time by which the
     shear histories advance (dt; 0 to evaluate the current state, as LAMMPS's setup
-    does). ``A``: the audit rows (``layout``), to accumulate the energy audit — each grain's
-    dashpot force (the integrator books its work over the step), and each pair's slip
-    and opening losses on its lower-id grain, so that every pair is counted once on any
-    number of ranks — or None: numba compiles a loop without the audit."""
+    does). ``A``: the audit rows (``layout``), to accumulate the energy audit — each
+    grain's dashpot force (the integrator books its work over the step), and each pair's
+    slip and opening losses on its lower-id grain, so that every pair is counted once on
+    any number of ranks — or None: numba compiles a loop without the audit."""
     kn = prm[P_KN]
     ks = prm[P_KS]
     gam = prm[P_GAMMA]
@@ -110,7 +110,7 @@ def pair_forces_frictional(G, F, pa, pb, S, prm, dth, A):
         # the dashpot force and the tangential velocity from the unnormalised normal
         # (dx, dy), so that they are formed while the root and the division run: the
         # loop is bound by the latency of one pair's chain (root, division, force,
-        # Coulomb clamp), and this takes two multiplications off it (the pair loop 8-12%
+        # Coulomb clamp), and this takes two multiplications off it (whole steps 6-8%
         # faster on an AMD EPYC, docs/BENCHMARKS.md)
         dvx = G[a, VX] - G[b, VX]
         dvy = G[a, VY] - G[b, VY]
