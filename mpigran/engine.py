@@ -299,14 +299,11 @@ class Engine:
                 f"{self.dt:.4g}) — or a grain shot out by a huge overlap")
 
     def ensure_force_capacity(self):
+        """F and A with a row for every row of the grain store (grown together)."""
         cap = self.grains.ids.size
         if self.F.shape[0] < cap:
-            F = np.zeros((cap, K.NF))
-            F[:self.F.shape[0]] = self.F
-            self.F = F
-            A = np.zeros((cap, K.NA))
-            A[:self.A.shape[0]] = self.A
-            self.A = A
+            self.F, self.A = (np.concatenate([X, np.zeros((cap - X.shape[0], X.shape[1]))])
+                              for X in (self.F, self.A))
 
     def force_rows(self, sel):
         """Rows ``sel`` of F and A as one row of eight (``layout.N_FORCE_ROW``), for

@@ -25,7 +25,8 @@ import numpy as np
 
 def engine(pkg, scene_path, overrides, warmup):
     """A one-rank engine of the scene's first stage, from package ``pkg``, warmed up
-    (kernels compiled, both kinds of rebuild done once)."""
+    (kernels compiled, both kinds of rebuild done once). The set-up of ``mpigran.bench``,
+    written out here because the old tree may predate any helper the new one has."""
     def m(name):
         return importlib.import_module(f"{pkg}.{name}")
     scene = m("scene").load_scene(scene_path, ["output.energy_audit=false"] + overrides)
