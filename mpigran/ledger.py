@@ -169,7 +169,9 @@ def record(run_dir, study: str | None = None) -> dict:
         status.get("step")
     wall = None
     if "started" in status and "heartbeat" in status:
-        wall = round(float(status["heartbeat"]) - float(status["started"]), 3)
+        # this attempt's time and that of the attempts before a restart
+        wall = round(float(status["heartbeat"]) - float(status["started"])
+                     + float(status.get("wall_before", 0.0)), 3)
     final, walls = run.final, run.walls
     if final and walls and "y" in walls:
         wr = 0.5 * float(scene.get("walls", {}).get("grain_diameter", 1.0))

@@ -98,6 +98,7 @@ class Simulation:
         self._last_checkpoint = None
         self._state, self._message = "starting", None
         self._t_wall0 = time.time()
+        self._wall_before = 0.0                # wall seconds of earlier attempts (restarts)
         self._hb = (time.monotonic(), 0)       # (time, step) of the last heartbeat
         self._hb_interval = self.HEARTBEAT
         self._rate = float("nan")
@@ -268,6 +269,8 @@ class Simulation:
         e.put_force_rows(0, F_by_id[pos])
         e.step = int(attrs["step"])
         e.rebuilds = int(attrs["rebuilds"])
+        # checkpoints before this key: the earlier attempts' time is not known
+        self._wall_before = float(attrs.get("wall_s", 0.0))
         e.prm[K.P_VISC] = float(attrs["damping"])
         self.stage_index = int(attrs["stage_index"])
         self.prog = json.loads(attrs["progress"])
@@ -319,6 +322,7 @@ class Simulation:
             "name": self.scene.name, "out_dir": os.path.abspath(self.out_dir),
             "host": socket.gethostname(), "pid": os.getpid(), "ranks": self.world.size,
             "grains": int(getattr(self, "n_grains", 0)), "started": self._t_wall0,
+            "wall_before": self._wall_before,
             "heartbeat": time.time(), "heartbeat_interval": self._hb_interval,
             "step": int(e.step), "rows": int(self.live.rows) if self.live else 0,
             "stages": stages, "stage_index": int(self.stage_index),
@@ -524,7 +528,9 @@ class Simulation:
                  "stage_index": meta["stage_index"], "progress": meta["progress"],
                  "audit_origin": json.dumps(list(self.audit_origin)),
                  "stage_rows": meta["stage_rows"], "rows": meta["rows"],
-                 "ranks": self.world.size}
+                 "ranks": self.world.size,
+                 # the run's wall time so far over every attempt (the ledger's wall_s)
+                 "wall_s": self._wall_before + time.time() - self._t_wall0}
         path = os.path.join(self.out_dir, "checkpoint.h5")
         write_checkpoint(path, arrays, attrs)
         self._last_checkpoint = {"path": os.path.abspath(path), "step": int(attrs["step"])}

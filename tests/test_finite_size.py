@@ -132,3 +132,49 @@ def test_cfbc_by_size_pairs_layers_at_one_shear_rate():
     assert abs(out[0]["nu_mean"] - 0.809) < 1e-12 and abs(out[0]["nu_sem"] - 0.001 /
                                                            np.sqrt(3)) < 1e-12
     assert out[1]["static_nu_c"] == 0.812 and out[1]["static_bulk_nu_c"] == 0.818
+
+
+def _ledger_point(tmp_path, nu, z_step, n_step, kn=1.0, floor=None):
+    """A static ledger point (scene text and results only) written under tmp_path."""
+    from mpigran import ledger
+    extra = "" if floor is None else f"drift_floor = {floor}\n"
+    text = (f'name = "p{nu}"\n[grains]\nn_side = 96\nseed = 1\n[contact]\nkn = {kn}\n'
+            f'mu = 0.0\n[box]\nsolid_fraction = {nu}\n[[stages]]\ntype = "compact"\n'
+            f'[[stages]]\ntype = "relax"\n[[stages]]\ntype = "step_strain"\n{extra}')
+    res = {"1_relax": {"Z": 3.7, "N": 2e-7, "N_bottom": 2e-7, "nu": nu},
+           "2_step_strain": {"Z": z_step, "N": n_step, "N_bottom": n_step, "nu": nu,
+                             "G": 0.0}}
+    rec = {"format": ledger.FORMAT, "name": f"p{nu}", "scene": text, "results": res}
+    ledger.write_point(tmp_path / f"p{nu}.json", rec)
+
+
+def test_a_held_packing_without_stress_is_not_rigid(tmp_path):
+    """Z >= 1 after the step at a confining stress of ~0 (contacts of vanishing overlap
+    the step did not open: 192x192 frictionless, Z 3.2 at N 4e-13) reads as loose; the
+    floor is the step strain's drift_floor x k_n, and the jump moves to the first point
+    that carries a stress."""
+    from mpigran.analysis.loading import load_runs
+    from mpigran.analysis.tables import static_table
+    _ledger_point(tmp_path, 0.8475, 0.04, 1e-17)
+    _ledger_point(tmp_path, 0.85, 3.2, 4e-13)
+    _ledger_point(tmp_path, 0.8525, 3.7, 4e-4)
+    rows = {r["nu"]: r for r in static_table(load_runs([tmp_path]))}
+    assert rows[0.85]["Z_step"] == 3.2 and rows[0.85]["Z_rigid"] == 0.0
+    assert rows[0.8525]["Z_rigid"] == 3.7 and rows[0.8475]["Z_rigid"] == 0.0
+    assert seed_jumps(list(rows.values())) == {1: (0.85, 0.8525)}
+    # without Z_rigid (Z_step alone) the point of vanishing stress would read as jammed
+    bare = [{k: v for k, v in r.items() if k != "Z_rigid"} for r in rows.values()]
+    assert seed_jumps(bare) == {1: (0.8475, 0.85)}
+
+
+def test_the_stress_floor_scales_with_the_stiffness(tmp_path):
+    """The floor is a stress: drift_floor x k_n. With k_n = 1e4 a packing at N = 1e-3
+    (an overlap of 1e-7) holds no stress the protocol resolves; at k_n = 1 it does."""
+    from mpigran.analysis.loading import load_runs
+    from mpigran.analysis.tables import static_table
+    _ledger_point(tmp_path, 0.85, 3.5, 1e-3, kn=1e4)
+    _ledger_point(tmp_path, 0.86, 3.5, 1e-3, kn=1.0)
+    _ledger_point(tmp_path, 0.87, 3.5, 1e-3, kn=1.0, floor=1e-2)
+    rows = {r["nu"]: r for r in static_table(load_runs([tmp_path]))}
+    assert rows[0.85]["Z_rigid"] == 0.0 and rows[0.86]["Z_rigid"] == 3.5
+    assert rows[0.87]["Z_rigid"] == 0.0

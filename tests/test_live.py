@@ -13,6 +13,7 @@ import pytest
 
 from mpigran.io import open_run, LiveRun
 from mpigran.io.live import LiveSeries, read_live_series, verdict, write_status, SERIES
+from mpigran import ledger
 from mpigran.status import describe
 from mpigran.cli import main as cli_main
 
@@ -214,12 +215,21 @@ steps = 3000
     sim = Simulation(scene, tmp_path, world=self_world(), progress=False)
     assert sim.run(until_step=sim.engine.step + 1230) is False
     sim.close()
-    assert json.load(open(tmp_path / "status.json"))["state"] == "stopped"
+    first = json.load(open(tmp_path / "status.json"))
+    assert first["state"] == "stopped"
     rows_cut = read_live_series(str(tmp_path / SERIES))[1]
     again = Simulation(None, None, world=self_world(), progress=False,
                        restart=str(tmp_path / "checkpoint.h5"))
     assert again.run()
     again.close()
+    # the first attempt's wall time up to its checkpoint (written just before its last
+    # status) is carried into the restart's status, so that the ledger's wall_s counts
+    # both attempts
+    end = json.load(open(tmp_path / "status.json"))
+    span = first["heartbeat"] - first["started"]
+    assert 0 < end["wall_before"] <= span
+    assert ledger.record(tmp_path, "unit")["wall_s"] == pytest.approx(
+        end["wall_before"] + end["heartbeat"] - end["started"], abs=2e-3)
     run = open_run(tmp_path)
     cols, n = read_live_series(str(tmp_path / SERIES))
     assert n == len(run.series["step"]) > rows_cut

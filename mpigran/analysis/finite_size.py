@@ -27,13 +27,21 @@ def side(row):
     return int(round(math.sqrt(row["count"])))
 
 
+# the coordination measures a jump is read from, first found first (``_z``)
+Z_JUMP = ("Z_rigid", "Z_step", "Z")
+
+
 def _z(r):
-    """The coordination a jump is read from: after the step strain's relaxation where
-    the point has one (a relaxation ended by the KE test can leave contacts of vanishing
-    overlap in a loose packing, which the step's small kick opens: Z_step is 0 there,
-    and rises with the rigid network), else at the end of relax."""
-    z = r.get("Z_step", float("nan"))
-    return z if np.isfinite(z) else r["Z"]
+    """The coordination a jump is read from: that of the rigid network after the step
+    strain's relaxation where the point has one (Z_rigid: a relaxation ended by the KE
+    test can leave contacts of vanishing overlap in a loose packing, which the step's
+    small kick opens, or leaves at a stress of ~0 that no rigid packing has), else Z
+    after the step, else at the end of relax."""
+    for k in Z_JUMP:
+        z = r.get(k, float("nan"))
+        if np.isfinite(z):
+            return z
+    return float("nan")
 
 
 def seed_jumps(rows):
@@ -69,7 +77,8 @@ def size_entry(rows, fit_entry=None):
          "seed_jump_sem": (float(mids.std(ddof=1) / math.sqrt(mids.size))
                            if mids.size >= 2 else float("nan"))}
     fe = fit_entry or {}
-    step = fe.get("alt", {}).get("Z_step", {})
+    alt = fe.get("alt", {})
+    step = next((alt[k] for k in Z_JUMP[:-1] if alt.get(k)), {})
     jp = step.get("jump", fe.get("jump") if not step else None)
     if jp is None:
         try:
@@ -350,9 +359,11 @@ def finite_size_md(fs, bands):
     """Markdown of the finite-size analysis."""
     f = _f
     md = ["## Finite size: nu_c(L)", "",
-          "Per size L (grains per side), read from Z after the step strain (Z_step: a "
-          "relaxation ended by the KE test leaves vanishing contacts in loose packings, "
-          "which the step opens): the jump form's nu_c and its bracket (all seeds "
+          "Per size L (grains per side), read from the rigid network's Z after the "
+          "step strain (Z_rigid: Z_step where the packing carries a confining stress of "
+          "at least the step strain's drift_floor x k_n, else 0; a relaxation ended by "
+          "the KE test leaves vanishing contacts in loose packings, which the step opens "
+          "or leaves at a stress of ~0): the jump form's nu_c and its bracket (all seeds "
           "pooled), the paper's power law nu_c, the mean ± sem of the seeds' own jumps "
           f"(largest nu with Z < {Z_RIGID:g} to the smallest with Z >= {Z_RIGID:g}) and "
           "their spread (the transition's width at that size); the wall bands (two "

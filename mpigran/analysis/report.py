@@ -321,6 +321,15 @@ def _static_md(rows, fits):
                   ", ".join(f"`{_label(r['path'])}` (Z {r['Z']:.2f} -> "
                             f"{r['Z_step']:.2f}, N {r['N']:.1e})" for r in loose[:8]))
         md.append("")
+    limp = [r for r in rows if np.isfinite(r.get("Z_rigid", np.nan)) and
+            r["Z_step"] >= 1.0 and r["Z_rigid"] == 0.0]
+    if limp:
+        md.append(f"{len(limp)} static run(s) keep Z >= 1 after the step strain at a "
+                  "confining stress below the step strain's drift_floor x k_n (contacts of "
+                  "vanishing overlap the step did not open; counted as loose, Z_rigid = "
+                  "0): " + ", ".join(f"`{_label(r['path'])}` (Z {r['Z_step']:.2f}, "
+                                     f"N {r['N_step']:.1e})" for r in limp[:8]))
+        md.append("")
     neg = [r for r in rows if np.isfinite(r["G"]) and r["G"] < 0 and r["Z_nr"] > 0]
     if neg:
         md.append(f"{len(neg)} rigid packing(s) (Z_nr > 0) with G < 0, i.e. the step's "

@@ -31,7 +31,7 @@ def static_fits(rows, n_boot=100):
 
     entry: n, n_nu, seeds; "power" and "jump" fits of Z (the paper's, end of relax);
     "N_prop" = (c, err, R²) of N = c Z (nu - nu_c)_+ and "G_prop" of G = b Z, with nu_c of
-    the power law; "alt": {"Z_step" | "Z_nr": {"power", "jump"}} the same fits of the other
+    the power law; "alt": {"Z_step" | "Z_rigid" | "Z_nr": {"power", "jump"}} the same fits of the other
     coordination measures."""
     out = {}
     keys = sorted({(r["mu"], r["size"]) for r in rows})
@@ -40,8 +40,8 @@ def static_fits(rows, n_boot=100):
         sel = [r for r in rows if r["mu"] == mu and (size == "all" or r["size"] == size)]
         if size == "all" and len({r["size"] for r in sel}) < 2:
             continue
-        col = {k: np.array([r[k] for r in sel], float) for k in ("nu", "Z", "Z_step",
-                                                                  "Z_nr", "N", "G")}
+        col = {k: np.array([r.get(k, np.nan) for r in sel], float)
+               for k in ("nu", "Z", "Z_step", "Z_rigid", "Z_nr", "N", "G")}
         nu = col["nu"]
         entry = {"n": len(sel), "n_nu": np.unique(np.round(nu, 6)).size,
                  "seeds": len({r["seed"] for r in sel})}
@@ -51,7 +51,7 @@ def static_fits(rows, n_boot=100):
             entry["N_prop"] = fit_proportional(col["Z"] * np.clip(nu - pw.nu_c, 0, None),
                                                col["N"])
         entry["G_prop"] = fit_proportional(col["Z"], col["G"])
-        entry["alt"] = {k: _z_fits(nu, col[k], n_boot) for k in ("Z_step", "Z_nr")
+        entry["alt"] = {k: _z_fits(nu, col[k], n_boot) for k in ("Z_step", "Z_rigid", "Z_nr")
                         if np.isfinite(col[k]).sum() >= 4}
         out[(mu, size)] = entry
     return out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..scene import _STAGE_DEFAULTS
 from .loading import _shear_rows
 
 
@@ -11,27 +12,54 @@ Z_VARIANTS = {
     "Z": "Z at the end of relax (SPEC §7)",
     "Z_step": "Z after the step strain's relaxation",
     "Z_nr": "Z_nr (rattlers removed), end of relax",
+    "Z_rigid": "Z after the step strain where the packing carries a stress, else 0",
 }
 
 
+def stress_floor(run, index):
+    """The confining stress below which a held packing carries no stress the static
+    protocol resolves: the step strain's ``drift_floor`` x k_n (1e-6 k_n by default),
+    the scale its end rule already treats as ~0 (protocols.StepStrain).
+
+    Why it separates rigid from loose: a relaxation ended by the KE test at 1e-14 per
+    grain leaves residual forces of order sqrt(2 k_n KE) ~ 1e-7 k_n per contact, and the
+    loose packings' contacts of vanishing overlap carry N ~ 1e-13-1e-7 after it; a jammed
+    packing carries N of order (dN/dnu)(nu - nu_c), and with the slope the ledger shows
+    (N ~ 3.5e-4 at 0.0025 above the 96x96 jump, ~0.14 k_n per unit nu) the floor is a
+    distance below 1e-4 of the 0.0025 grid from the jump: it moves no jump reading by
+    more than a twentieth of a grid step."""
+    st = run.stage(index) if index is not None else {}
+    kn = float(run.scene.get("contact", {}).get("kn", 1.0))
+    floor = st.get("drift_floor", _STAGE_DEFAULTS["step_strain"]["drift_floor"])
+    return float(floor) * kn
+
+
 def static_table(runs):
-    """Per static run: mu, count, size, seed, nu, Z, Z_nr, N, G, Z_step, converged.
+    """Per static run: mu, count, size, seed, nu, Z, Z_nr, N, G, Z_step, N_step, Z_rigid,
+    converged.
 
     Z, Z_nr and N are the relaxed state's (SPEC §7: read at the end of relax), N the mean
     of the top and bottom walls; G is the step strain's (nan when the run has none) and
     Z_step the coordination at the end of the step strain's own relaxation: in loose
     packings the relax stage can end with many contacts of vanishing overlap that the
-    small kick of the step opens (see the report notes)."""
+    small kick of the step opens (see the report notes). Where the kick does not open
+    them all (192x192 frictionless: Z 3.2 at N 4e-13 after the step) Z_step still counts
+    contacts of a packing that holds no stress: Z_rigid is Z_step where N_step (the mean
+    of both walls' N after the step) reaches ``stress_floor``, else 0 -- the coordination
+    of a rigid network, which a jump is read from."""
     rows = []
     for r in runs:
         if "static" not in r.kinds:
             continue
         _, rel = r.result("relax")
-        _, ss = r.result("step_strain", last=False)
+        si, ss = r.result("step_strain", last=False)
         src = rel or ss
         if src is None:
             continue
         n_top, n_bot = src.get("N", np.nan), src.get("N_bottom", np.nan)
+        z_step = float(ss.get("Z", np.nan)) if ss else np.nan
+        n_step = (float(np.nanmean([ss.get("N", np.nan), ss.get("N_bottom", np.nan)]))
+                  if ss else np.nan)
         rows.append({
             "path": r.path, "mu": r.mu, "count": r.count, "size": r.size_label,
             "seed": r.seed, "nu": float(src.get("nu", np.nan)),
@@ -42,7 +70,9 @@ def static_table(runs):
             "G_err_rel": (abs(float(ss["G_err"]) / float(ss["G"]))
                           if ss and "G_err" in ss and ss.get("G") and
                           np.isfinite(ss["G_err"]) else np.nan),
-            "Z_step": float(ss.get("Z", np.nan)) if ss else np.nan,
+            "Z_step": z_step, "N_step": n_step,
+            "Z_rigid": (z_step if n_step >= stress_floor(r, si) else 0.0)
+                       if np.isfinite(z_step) and np.isfinite(n_step) else z_step,
             "converged": bool(src.get("converged", True)) and
                          bool(ss.get("converged", True) if ss else True),
         })
