@@ -80,6 +80,8 @@ def main():
                 acc.append(time.perf_counter() - t0)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    # the two engines ran the same steps: a change meant to keep every bit says so here
+    same = all(np.array_equal(_by_id(old, f), _by_id(new, f)) for f in ("G", "C"))
     t_old, t_new = np.array(t_old), np.array(t_new)
     ratio = t_old / t_new
     print(f"{a.scene}: {n} grains, {a.rounds} rounds of {a.chunk} steps each")
@@ -87,6 +89,14 @@ def main():
           f"new {n * a.chunk / np.median(t_new) / 1e6:.2f} M/s (medians); new/old speed: "
           f"median of paired ratios {np.median(ratio):.3f} "
           f"(quartiles {np.percentile(ratio, 25):.3f}-{np.percentile(ratio, 75):.3f})")
+    print(f"final states bit for bit the same: {'yes' if same else 'NO'}")
+
+
+def _by_id(e, field):
+    """An engine's owned rows of grain store ``field``, in id order."""
+    g = e.grains
+    n = g.n_own
+    return getattr(g, field)[:n][np.argsort(g.ids[:n])]
 
 
 if __name__ == "__main__":
