@@ -30,22 +30,55 @@ MPIEXEC = os.path.join(os.path.dirname(sys.executable), "mpiexec")
 STEPS = {"c24": 20000, "c100": 5000, "c316": 1000}
 
 
-def lammps(data, ranks, steps, mu):
+def lammps_cmd(data, ranks, steps, mu):
+    """(command, environment) of ``bench.sh`` on a saved state."""
     env = {**os.environ, "MU": str(mu)}
-    out = subprocess.run(["bash", os.path.join(SHARED, "bench.sh"), "--data", data, str(ranks),
-                          str(steps)], capture_output=True, text=True, env=env, check=True)
-    m = re.search(r"free_steps_per_s=(\d+)", out.stdout)
-    return float(m.group(1))
+    return ["bash", os.path.join(SHARED, "bench.sh"), "--data", data, str(ranks),
+            str(steps)], env
 
 
-def mpigran(state, ranks, steps, mu, audit):
+def parse_lammps(stdout):
+    """LAMMPS's free particle-steps per second from bench.sh's output."""
+    return float(re.search(r"free_steps_per_s=(\d+)", stdout).group(1))
+
+
+def unpack_state(state, tmp):
+    """The saved LAMMPS state ``state`` (``../shared/bench/<state>.data.gz``) unpacked
+    under ``tmp``; its path."""
+    data = os.path.join(tmp, f"{state}.data")
+    with gzip.open(os.path.join(SHARED, f"{state}.data.gz"), "rb") as f, open(data, "wb") as g:
+        shutil.copyfileobj(f, g)
+    return data
+
+
+def lammps(data, ranks, steps, mu):
+    cmd, env = lammps_cmd(data, ranks, steps, mu)
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=True)
+    return parse_lammps(out.stdout)
+
+
+def mpigran_cmd(state, ranks, steps, mu, audit):
+    """The ``mpigran bench`` command of a state's shear scene."""
     scene = os.path.join(ROOT, "jobs", "bench", f"{state}_shear.toml")
     cmd = [sys.executable, "-m", "mpigran", "bench", scene, "--steps", str(steps), "--json",
            "--set", f"contact.mu={mu}", "--set", f"output.energy_audit={str(audit).lower()}"]
-    if ranks > 1:
-        cmd = [MPIEXEC, "-n", str(ranks)] + cmd
-    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return [MPIEXEC, "-n", str(ranks)] + cmd if ranks > 1 else cmd
+
+
+def bench_json(stdout):
+    """The JSON object ``mpigran bench --json`` prints last."""
+    return json.loads(stdout.strip().splitlines()[-1])
+
+
+def parse_mpigran(stdout):
+    """mpigran's particle-steps per second from ``mpigran bench --json``."""
+    return float(bench_json(stdout)["particle_steps_per_s"])
+
+
+def mpigran(state, ranks, steps, mu, audit):
+    out = subprocess.run(mpigran_cmd(state, ranks, steps, mu, audit), capture_output=True,
+                         text=True, check=True)
+    return bench_json(out.stdout)
 
 
 def main():
@@ -69,9 +102,7 @@ def main():
     tmp = tempfile.mkdtemp()
     rows = []
     for st in a.states:
-        data = os.path.join(tmp, f"{st}.data")
-        with gzip.open(os.path.join(SHARED, f"{st}.data.gz"), "rb") as f, open(data, "wb") as g:
-            shutil.copyfileobj(f, g)
+        data = unpack_state(st, tmp)
         for p in a.ranks:
             lr, mr, ar, extra = [], [], [], None
             for _ in range(a.repeat):
