@@ -65,7 +65,8 @@ def main():
             res[name]["alone"].append(parse(_run([_pinned(cmd, 0)], env)[0]))
             both = _run([_pinned(cmd, 0), _pinned(cmd, 1)], env)
             res[name]["together"].append(statistics.mean(parse(o) for o in both))
-    print(f"{a.state}, {steps} steps, one rank, {a.rounds} rounds (median, M particle-steps/s):")
+    print(f"{a.state}, {steps} steps, one rank, {a.rounds} rounds "
+          "(median, M particle-steps/s):")
     for name, d in res.items():
         alone = statistics.median(d["alone"]) / 1e6
         both = statistics.median(d["together"]) / 1e6

@@ -46,7 +46,8 @@ def unpack_state(state, tmp):
     """The saved LAMMPS state ``state`` (``../shared/bench/<state>.data.gz``) unpacked
     under ``tmp``; its path."""
     data = os.path.join(tmp, f"{state}.data")
-    with gzip.open(os.path.join(SHARED, f"{state}.data.gz"), "rb") as f, open(data, "wb") as g:
+    src = os.path.join(SHARED, f"{state}.data.gz")
+    with gzip.open(src, "rb") as f, open(data, "wb") as g:
         shutil.copyfileobj(f, g)
     return data
 

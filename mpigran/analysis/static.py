@@ -31,8 +31,8 @@ def static_fits(rows, n_boot=100):
 
     entry: n, n_nu, seeds; "power" and "jump" fits of Z (the paper's, end of relax);
     "N_prop" = (c, err, R²) of N = c Z (nu - nu_c)_+ and "G_prop" of G = b Z, with nu_c of
-    the power law; "alt": {"Z_step" | "Z_rigid" | "Z_nr": {"power", "jump"}} the same fits of the other
-    coordination measures."""
+    the power law; "alt": {"Z_step" | "Z_rigid" | "Z_nr": {"power", "jump"}} the same fits
+    of the other coordination measures."""
     out = {}
     keys = sorted({(r["mu"], r["size"]) for r in rows})
     mus = sorted({k[0] for k in keys})
@@ -51,7 +51,8 @@ def static_fits(rows, n_boot=100):
             entry["N_prop"] = fit_proportional(col["Z"] * np.clip(nu - pw.nu_c, 0, None),
                                                col["N"])
         entry["G_prop"] = fit_proportional(col["Z"], col["G"])
-        entry["alt"] = {k: _z_fits(nu, col[k], n_boot) for k in ("Z_step", "Z_rigid", "Z_nr")
+        entry["alt"] = {k: _z_fits(nu, col[k], n_boot)
+                        for k in ("Z_step", "Z_rigid", "Z_nr")
                         if np.isfinite(col[k]).sum() >= 4}
         out[(mu, size)] = entry
     return out

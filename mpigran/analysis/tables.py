@@ -25,9 +25,9 @@ def stress_floor(run, index):
     grain leaves residual forces of order sqrt(2 k_n KE) ~ 1e-7 k_n per contact, and the
     loose packings' contacts of vanishing overlap carry N ~ 1e-13-1e-7 after it; a jammed
     packing carries N of order (dN/dnu)(nu - nu_c), and with the slope the ledger shows
-    (N ~ 3.5e-4 at 0.0025 above the 96x96 jump, ~0.14 k_n per unit nu) the floor is a
-    distance below 1e-4 of the 0.0025 grid from the jump: it moves no jump reading by
-    more than a twentieth of a grid step."""
+    (N ~ 3.5e-4 at 0.0025 above the 96x96 jump, ~0.14 k_n per unit nu) the floor is
+    reached within ~1e-5 of nu_c: it moves no jump reading by more than 1% of the 0.0025
+    grid step."""
     st = run.stage(index) if index is not None else {}
     kn = float(run.scene.get("contact", {}).get("kn", 1.0))
     floor = st.get("drift_floor", _STAGE_DEFAULTS["step_strain"]["drift_floor"])
