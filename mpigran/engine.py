@@ -153,8 +153,7 @@ class Engine:
         return {"ids": g.ids[:g.n_tot].copy(), "n_own": n, "G": g.G[:n].copy(),
                 "C": g.C[:n].copy(), "F": self.force_rows(slice(0, n)),
                 "pa": self.pa.copy(), "pb": self.pb.copy(), "S": self.S.copy(),
-                "wi": self.wi.copy(),
-                "wk": self.wk.copy(), "WS": self.WS.copy(),
+                "wi": self.wi.copy(), "wk": self.wk.copy(), "WS": self.WS.copy(),
                 "walls": self.walls.state.copy(), "step": self.step,
                 "rebuilds": self.rebuilds}
 

@@ -77,6 +77,11 @@ _STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 
+def stage_default(stage_type: str, key: str) -> Any:
+    """The default of a stage key (what a scene that does not give it resolves to)."""
+    return _STAGE_DEFAULTS[stage_type][key]
+
+
 @dataclass(frozen=True)
 class Grains:
     count: int | None = None

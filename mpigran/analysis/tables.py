@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..scene import _STAGE_DEFAULTS
+from ..scene import stage_default
 from .loading import _shear_rows
 
 
@@ -30,7 +30,7 @@ def stress_floor(run, index):
     grid step."""
     st = run.stage(index) if index is not None else {}
     kn = float(run.scene.get("contact", {}).get("kn", 1.0))
-    floor = st.get("drift_floor", _STAGE_DEFAULTS["step_strain"]["drift_floor"])
+    floor = st.get("drift_floor", stage_default("step_strain", "drift_floor"))
     return float(floor) * kn
 
 
