@@ -2,6 +2,8 @@
 set-up excluded."""
 import time
 
+import numpy as np
+
 from .domain import world as _world
 from .kernels import layout as K
 from .protocols import make_stage
@@ -64,6 +66,9 @@ def bench(scene, steps, warmup=50):
         out["rebuild_share"] = round((e.rebuild_seconds - s0) / dt, 4)
     else:
         out["ghosts_per_rank"] = w.max(int(e.grains.n_ghost))
+        # the strips at the end (moved towards equal work at rebuilds: ``rebalance``)
+        out["strip_widths"] = [round(float(x), 3) for x in np.diff(e.domain.edges)]
+        out["rebalances"] = e.domain.rebalances
         # per-step split on the slowest rank: kernels, halo refresh, rebuilds, global
         # reductions (waiting for other ranks included), and Python overhead (the rest)
         tm = dict(e.domain.timers)

@@ -68,20 +68,23 @@ def walls_for(length):
     return Walls.regular(length, 0.0, HEIGHT, 1.0, WALL_ID0, 1.0)
 
 
-def engines(rows, length, mu=MU, mass=1.0, rmax=RMAX, top=None):
+def engines(rows, length, mu=MU, mass=1.0, rmax=RMAX, top=None, audit=True,
+            balance=False):
     """(serial engine on the full store, parallel engine on this rank's share); ``top``:
-    (mode, vx, normal_stress) of the top wall, held by default."""
+    (mode, vx, normal_stress) of the top wall, held by default. The strip edges stay
+    where they start (the tests of crossings name them) unless ``balance``."""
     def walls():
         w = walls_for(length)
         if top is not None:
             w.set_mode(1, top[0], vx=top[1], normal_stress=top[2])
         return w
     ser = Engine(grains_from(rows, mass), walls(), length, KN, KS, GAMMA, mu, DT,
-                 SKIN, domain=None, rmax=rmax)
+                 SKIN, domain=None, rmax=rmax, audit=audit)
     dom = StripDomain(world(), length, rmax, SKIN)
+    dom.balance = balance
     mine = dom.select_owned(grains_from(rows, mass))
     par = Engine(mine, walls(), length, KN, KS, GAMMA, mu, DT, SKIN, domain=dom,
-                 rmax=rmax)
+                 rmax=rmax, audit=audit)
     return ser, par
 
 
@@ -179,13 +182,12 @@ def ownership(par):
     own = {}
     dup = []
     wrong = []
-    width = par.domain.width
     for r, ids, xr in parts:
         for i, x in zip(ids, xr):
             if int(i) in own:
                 dup.append(int(i))
             own[int(i)] = r
-            if min(int(x / width), w.size - 1) != r:
+            if int(par.domain.owner(x)) != r:
                 wrong.append((int(i), float(x), r))
     return own, dup, wrong
 
@@ -590,3 +592,59 @@ def test_halo_through_shared_memory_on_one_node():
     ser, par = engines(rows, L12)
     agree(par.domain.shm == expect, f"shm {par.domain.shm}, expected {expect}")
     run_and_compare(ser, par, 200, every=25)
+
+
+# ---- the early pass of a step's pairs, and strip edges that follow the ranks' work ------
+def _dense_rows(seed, speed):
+    """A box of touching grains with random motions: 11 rows of 11, 0.98 apart (radii
+    0.5: every neighbour touches), many of them across both edges."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    gid = 1
+    for j in range(11):
+        for i in range(11):
+            x = (0.55 + 1.09 * i + 0.3 * (j % 2)) % L12
+            y = 0.7 + 0.98 * j
+            v = rng.normal(0.0, speed, 3)
+            rows.append((gid, x, y, v[0], v[1], v[2], 0.5 - 0.04 * rng.random()))
+            gid += 1
+    return rows
+
+
+@pytest.mark.parametrize("mu", [MU, 0.0])
+def test_early_pass_before_the_ghosts_equals_serial(mu):
+    """Without the energy audit a step computes the pairs that need no ghost while the
+    ghosts and the collective travel (``kernels.split``), and adds the border grains'
+    contributions in list order after: every grain, history and wall bit for bit the
+    serial run's, through rebuilds that drop the early work."""
+    ser, par = engines(_dense_rows(3, 0.3), L12, mu=mu, audit=False)
+    assert par.domain.shm, "the early pass runs with the shared-memory halo"
+    run_and_compare(ser, par, 400, every=40)
+    flags = par.late_flags
+    from mpigran.kernels.split import LATE_GHOST
+    kinds = (int(np.count_nonzero(flags & LATE_GHOST)),
+             int(np.count_nonzero((flags & LATE_GHOST) == 0)))
+    # both kinds of late pair occur: ghost pairs, and pairs of border grains without one
+    agree(kinds[0] > 0 and kinds[1] > 0, f"late pairs (ghost, other) {kinds}")
+    early = int(world().int_sum([par.domain.early_steps])[0])
+    agree(par.rebuilds > 5 and early > 2 * 300, f"rebuilds {par.rebuilds}, early {early}")
+
+
+def test_edges_follow_the_work_and_change_no_bit():
+    """Rank 0 reports far more compute time: at the rebuilds its strip shrinks (by at
+    most a quarter halo a move, never below half its equal width), the grains change
+    owners with their histories, and every bit stays the serial run's."""
+    ser, par = engines(_dense_rows(5, 0.3), L12, audit=False, balance=True)
+    dom = par.domain
+    w = world()
+
+    def slow_rank0(step, own):
+        if w.rank == 0:
+            dom.timers["compute"] += 1.0
+
+    run_and_compare(ser, par, 600, every=20, on_step=slow_rank0)
+    edge = float(dom.edges[1])
+    quarter = 0.25 * dom.halo
+    agree(dom.rebalances >= 2 and edge < 6.0 - quarter and edge >= 3.0,
+          f"{dom.rebalances} moves, edge at {edge}")
+    agree(migrated(par) > 0, "no grain changed owner")
