@@ -16,7 +16,7 @@ from .kernels.exact import exact_sum, exact_partials, fix_merge_ranks, FIX_LEN
 from .kernels import layout as K
 from .kernels.integrate import (open_step, close_step, walls_open, walls_close,
                                 rebuild_needed, N_EXT)
-from .kernels.loop import local_forces, early_forces, late_forces
+from .kernels.loop import local_forces
 from .kernels.neighbors import (id_set, keys_touching, pack_rows, unpack_rows,
                                 leaving_histories, kept_rows, fill_holes)
 
@@ -161,14 +161,11 @@ class StripDomain:
         self.edges = np.array([r * self.width for r in range(self.P)] + [self.L])
         self.lo = self.edges[self.rank]
         self.hi = self.edges[self.rank + 1]
-        # ``MPIGRAN_OVERLAP=off``: every step's pairs in one pass after the exchange
-        self.overlap = os.environ.get("MPIGRAN_OVERLAP", "") not in ("off", "0")
-        self.balance = (self.P > 1
-                        and os.environ.get("MPIGRAN_BALANCE", "") not in ("off", "0"))
+        # off unless asked for (``MPIGRAN_BALANCE=on``): see ``rebalance``
+        self.balance = self.P > 1 and os.environ.get("MPIGRAN_BALANCE", "") in ("on", "1")
         self._busy_at = 0.0                # compute seconds at the last rebalance
         self._steps_at = 0
         self.rebalances = 0
-        self.early_steps = 0               # steps whose pairs began before the exchange
         self.left = (self.rank - 1) % self.P
         self.right = (self.rank + 1) % self.P
         self.neighbours = self._slots_of(self.rank, self.P)
@@ -196,14 +193,18 @@ class StripDomain:
         """Move the strip edges so that every rank's compute time per step would be
         equal, from each rank's measured compute seconds since the last move (at a
         neighbour-list build, before the migration, on every rank alike: every rank
-        computes the same edges from the same gathered times). The time a rank needs
-        per unit of strip length differs with its grains and with its core (on a shared
-        host one core ran 6-11% slower than the other for whole runs); since no bit of a
-        trajectory depends on where the edges are, they may follow the measured times.
-        Each move goes half way to the balance, by at most a quarter halo per edge, and
-        keeps every strip at least half its equal width and wider than the halo;
-        differences below 1% are left alone. ``MPIGRAN_BALANCE=off`` keeps the edges
-        equal."""
+        computes the same edges from the same gathered times). Since no bit of a
+        trajectory depends on where the edges are, they may follow measured times. Each
+        move goes half way to the balance, by at most a quarter halo per edge, and keeps
+        every strip at least half its equal width and wider than the halo; differences
+        below 1% are left alone.
+
+        Off unless ``MPIGRAN_BALANCE=on``: it pays where one rank is slower for seconds
+        at a time (a denser strip, a slower or busier core). On the 2-vCPU host of
+        docs/BENCHMARKS.md (session 12) the strips of the bench states hold equal work
+        to 1-2%, and which rank is slower changes every few tens of steps, faster than
+        rebuilds come: the edges then chased the noise and two-rank runs were no faster
+        (median of five paired ratios 0.95)."""
         if not self.balance:
             return False
         busy = self.timers["compute"] - self._busy_at
@@ -513,15 +514,10 @@ class StripDomain:
         nacc = e.accs.shape[0]
         # the extremes ride as float bits in the rows after the accumulators
         ext_send = send[nacc:].reshape(-1)[:N_EXT].view(np.float64)
-        # the early pass of the next step's pairs runs while its ghosts and the step's
-        # collective travel (``kernels.split``; not with the energy audit)
-        overlap = self.overlap and e.audit_rows is None
-        ahead = False
         for k in range(nsteps):
             t1 = clock()
             if need:
                 e.rebuild()
-                ahead = False
                 t2 = clock()
                 tm["rebuild"] += t2 - t1
             else:
@@ -531,18 +527,12 @@ class StripDomain:
                     self.shm_unpack(e, e.step % 2)
                 t2 = clock()
                 tm["halo"] += t2 - t1
-            if ahead:
-                late_forces(g.G, e.F, g.n_own, g.n_tot, e.pa, e.pb, e.S, e.S2, e.wi, e.wk,
-                            e.WS, w.gx, w.side, w.state, e.prm, e.frictional, e.accs,
-                            e.prm[K.P_DT], e.late, e.late_flags, e.late_buf)
-                e.S, e.S2 = e.S2, e.S
-            else:
-                # after a fused close_step the owned rows are cleared (not after a
-                # rebuild, which brings migrated grains' rows)
-                clear_from = 0 if (k == 0 or need) else g.n_own
-                local_forces(g.G, e.F, g.n_tot, e.pa, e.pb, e.S, e.wi, e.wk, e.WS, w.gx,
-                             w.side, w.state, e.prm, e.frictional, e.accs, e.prm[K.P_DT],
-                             e.audit_rows, clear_from)
+            # after a fused close_step the owned rows are cleared (not after a rebuild,
+            # which brings migrated grains' rows)
+            clear_from = 0 if (k == 0 or need) else g.n_own
+            local_forces(g.G, e.F, g.n_tot, e.pa, e.pb, e.S, e.wi, e.wk, e.WS, w.gx,
+                         w.side, w.state, e.prm, e.frictional, e.accs, e.prm[K.P_DT],
+                         e.audit_rows, clear_from)
             e.step += 1
             last = k == nsteps - 1
             close_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional, not last, True,
@@ -557,20 +547,7 @@ class StripDomain:
                 self.shm_pack(e, e.step % 2)
             t3b = clock()
             tm["halo"] += t3b - t3
-            if overlap and not last and self.shm:
-                req = self.comm.Iallgather(send, recv)
-                # this rank's own extremes already ask for a rebuild: no early pass
-                ahead = not rebuild_needed(ext, w.state, skin, cap)
-                if ahead:
-                    self.early_steps += 1
-                    early_forces(g.G, e.F, e.pa, e.pb, e.S, e.S2, e.prm, e.frictional,
-                                 e.prm[K.P_DT], e.late, e.late_flags, e.late_buf)
-                t3c = clock()
-                tm["compute"] += t3c - t3b
-                t3b = t3c
-                req.Wait()
-            else:
-                self.comm.Allgather(send, recv)
+            self.comm.Allgather(send, recv)
             fix_merge_ranks(recv[:, :nacc], w.state, K.WFX, K.WFY)
             t4 = clock()
             walls_close(w.state, e.prm)

@@ -16,7 +16,6 @@ from .kernels import layout as K
 from .kernels.exact import FIX_LEN
 from .kernels.loop import advance as _advance, local_forces, set_wall_forces, REBUILD
 from .kernels.integrate import close_step
-from .kernels.split import late_pairs, NB
 from .kernels.contact import affine_shear as _affine_shear
 from .kernels.neighbors import (find_pairs, split_radius, find_wall_pairs, owned_order,
                                 carry_pair_history, carry_wall_history,
@@ -224,11 +223,6 @@ class Engine:
                                            self.L, w.radius, self.skin)
         self.S = np.zeros(self.pa.size)
         self.WS = np.zeros(self.wi.size)
-        if self.domain is not None:
-            # the pairs a multi-rank step leaves until its ghosts arrive (``split``)
-            self.late, self.late_flags = late_pairs(self.pa, self.pb, g.n_own)
-            self.late_buf = np.empty((self.late.size, NB))
-            self.S2 = np.empty(self.pa.size) if self.frictional else self.S
         if carry is not None:
             lost = self._carry(carry, kept, history)
         else:

@@ -30,7 +30,10 @@ def test_three_and_four_ranks_equal_one(tmp_path, shear):
     sim.run()
     sim.close()
     for n in (3, 4):
-        r = run_mpi(n, sp, tmp_path / f"p{n}")
+        # on 4 ranks the strip edges also follow the ranks' measured work (they move at
+        # rebuilds, and no bit may change)
+        r = run_mpi(n, sp, tmp_path / f"p{n}",
+                    env={"MPIGRAN_BALANCE": "on"} if n == 4 else None)
         assert r.returncode == 0, r.stderr
         b = open_run(tmp_path / f"p{n}")
         assert b.attrs["ranks"] == n, "mpiexec must be MPICH's, not another MPI's"

@@ -54,57 +54,6 @@ def _opening_loss(s, vt, ks, dt):
     return 0.5 * ks * s * (s + vt * dt)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def frictional_law(dx, dy, rs, d2, dvx, dvy, imsum, spin, s, kn, ks, gam, muk, fmin, dth):
-    """The frictional contact law of one touching pair (SPEC §1) from its gap (dx, dy),
-    R_a + R_b, d^2, relative velocity, IM_a + IM_b, the contact points' spin sum
-    R_a w_a + R_b w_b and shear history s. Returns (new s, fx, fy, ft on grain a, the
-    dashpot's share (fd n_x, fd n_y) and the slip loss). Scalars only: numba inlines it
-    into the loops as if written out.
-
-    The dashpot force and the tangential velocity are formed from the unnormalised
-    normal (dx, dy), so that they are computed while the root and the division run:
-    the loop is bound by the latency of one pair's chain (root, division, force, Coulomb
-    clamp), and this takes two multiplications off it (whole steps 6-8% faster on an AMD
-    EPYC, docs/BENCHMARKS.md)."""
-    cn = gam / imsum * (dvx * dx + dvy * dy)
-    ct = dvy * dx - dvx * dy
-    d = np.sqrt(d2)
-    inv = 1.0 / d
-    nx = dx * inv
-    ny = dy * inv
-    vt = ct * inv - spin
-    fd = cn * inv
-    # max(): the optional clamp of attraction without a branch
-    fn = max(kn * (rs - d) - fd, fmin)
-    s, ft, loss = _tangential(s, vt, fn, ks, muk, dth)
-    fx = fn * nx - ft * ny
-    fy = fn * ny + ft * nx
-    return s, fx, fy, ft, fd * nx, fd * ny, loss
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def frictionless_law(dx, dy, rs, d2, dvx, dvy, imsum, kn, gam, fmin):
-    """The normal law alone (mu = 0 or k_s = 0): (fx, fy, fd n_x, fd n_y), as in
-    ``frictional_law``."""
-    cn = gam / imsum * (dvx * dx + dvy * dy)
-    d = np.sqrt(d2)
-    inv = 1.0 / d
-    nx = dx * inv
-    ny = dy * inv
-    fd = cn * inv
-    fn = max(kn * (rs - d) - fd, fmin)
-    return fn * nx, fn * ny, fd * nx, fd * ny
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def opening_loss(dx, dy, d2, dvx, dvy, spin, s, ks, dth):
-    """``_opening_loss`` of a listed pair that no longer touches, from its gap and
-    relative motion (the audit's opening loss, booked on the pair's lower-id grain)."""
-    vt = (dvy * dx - dvx * dy) * (1.0 / np.sqrt(d2)) - spin
-    return _opening_loss(s, vt, ks, dth)
-
-
 @njit(cache=True, error_model="numpy")
 def clear_forces(F, A, lo, n):
     """Clear the per-step accumulators of rows [lo, n) (``clear_row``)."""
@@ -151,25 +100,44 @@ def pair_forces_frictional(G, F, pa, pb, S, prm, dth, A):
             if A is not None:
                 s = S[k]
                 if s != 0.0:
-                    A[a, FOPEN] += opening_loss(
-                        dx, dy, d2, G[a, VX] - G[b, VX], G[a, VY] - G[b, VY],
-                        G[a, R] * G[a, W] + G[b, R] * G[b, W], s, ks, dth)
+                    inv = 1.0 / np.sqrt(d2)
+                    vt = ((G[a, VY] - G[b, VY]) * dx - (G[a, VX] - G[b, VX]) * dy) * inv \
+                        - (G[a, R] * G[a, W] + G[b, R] * G[b, W])
+                    A[a, FOPEN] += _opening_loss(s, vt, ks, dth)
             # a store without the load and test before it (a few % of the loop)
             S[k] = 0.0
             continue
-        s, fx, fy, ft, fdx, fdy, loss = frictional_law(
-            dx, dy, rs, d2, G[a, VX] - G[b, VX], G[a, VY] - G[b, VY], G[a, IM] + G[b, IM],
-            G[a, R] * G[a, W] + G[b, R] * G[b, W], S[k], kn, ks, gam, muk, fmin, dth)
+        # the dashpot force and the tangential velocity from the unnormalised normal
+        # (dx, dy), so that they are formed while the root and the division run: the
+        # loop is bound by the latency of one pair's chain (root, division, force,
+        # Coulomb clamp), and this takes two multiplications off it (whole steps 6-8%
+        # faster on an AMD EPYC, docs/BENCHMARKS.md)
+        dvx = G[a, VX] - G[b, VX]
+        dvy = G[a, VY] - G[b, VY]
+        cn = gam / (G[a, IM] + G[b, IM]) * (dvx * dx + dvy * dy)
+        ct = dvy * dx - dvx * dy
+        spin = G[a, R] * G[a, W] + G[b, R] * G[b, W]
+        d = np.sqrt(d2)
+        inv = 1.0 / d
+        nx = dx * inv
+        ny = dy * inv
+        vt = ct * inv - spin
+        fd = cn * inv
+        # max(): the optional clamp of attraction without a branch
+        fn = max(kn * (rs - d) - fd, fmin)
+        s, ft, loss = _tangential(S[k], vt, fn, ks, muk, dth)
         S[k] = s
+        fx = fn * nx - ft * ny
+        fy = fn * ny + ft * nx
         F[a, FX] += fx
         F[a, FY] += fy
         F[a, TQ] += ft
         if A is not None:
-            A[a, FDX] -= fdx
-            A[a, FDY] -= fdy
+            A[a, FDX] -= fd * nx
+            A[a, FDY] -= fd * ny
             A[a, FFRIC] += loss
-            A[b, FDX] += fdx
-            A[b, FDY] += fdy
+            A[b, FDX] += fd * nx
+            A[b, FDY] += fd * ny
         F[b, FX] -= fx
         F[b, FY] -= fy
         F[b, TQ] += ft
@@ -201,16 +169,24 @@ def pair_forces_frictionless(G, F, pa, pb, prm, A):
         d2 = dx * dx + dy * dy
         if d2 >= rs * rs:
             continue
-        fx, fy, fdx, fdy = frictionless_law(dx, dy, rs, d2, G[a, VX] - G[b, VX],
-                                            G[a, VY] - G[b, VY], G[a, IM] + G[b, IM],
-                                            kn, gam, fmin)
+        # the dashpot from the unnormalised normal, as in the frictional loop
+        cn = gam / (G[a, IM] + G[b, IM]) * ((G[a, VX] - G[b, VX]) * dx
+                                            + (G[a, VY] - G[b, VY]) * dy)
+        d = np.sqrt(d2)
+        inv = 1.0 / d
+        nx = dx * inv
+        ny = dy * inv
+        fd = cn * inv
+        fn = max(kn * (rs - d) - fd, fmin)
+        fx = fn * nx
+        fy = fn * ny
         F[a, FX] += fx
         F[a, FY] += fy
         if A is not None:
-            A[a, FDX] -= fdx
-            A[a, FDY] -= fdy
-            A[b, FDX] += fdx
-            A[b, FDY] += fdy
+            A[a, FDX] -= fd * nx
+            A[a, FDY] -= fd * ny
+            A[b, FDX] += fd * nx
+            A[b, FDY] += fd * ny
         F[b, FX] -= fx
         F[b, FY] -= fy
 

@@ -9,8 +9,6 @@ from numba import njit
 from .layout import WFX, WFY, P_DT, P_SKIN, P_CELL
 from .contact import clear_forces, pair_forces_frictional, pair_forces_frictionless, wall_forces
 from .exact import fix_value
-from .split import (early_pairs_frictional, early_pairs_frictionless,
-                    late_pairs_frictional, late_pairs_frictionless)
 from .integrate import (close_step, open_step, walls_open, walls_close, rebuild_needed,
                         N_EXT)
 
@@ -35,33 +33,6 @@ def local_forces(G, F, n_tot, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frict
         for c in range(accs.shape[1]):
             accs[a, c] = 0
     wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs, dth, A)
-
-
-@njit(cache=True)
-def early_forces(G, F, pa, pb, S, S2, prm, frictional, dth, late, flags, buf):
-    """The pairs of the coming step that need no ghost, computed before the ghosts
-    arrive (``split``): new shear histories into ``S2``, the border grains'
-    contributions kept in ``buf``. No energy audit."""
-    if frictional:
-        early_pairs_frictional(G, F, pa, pb, S, S2, prm, dth, late, flags, buf)
-    else:
-        early_pairs_frictionless(G, F, pa, pb, prm, late, flags, buf)
-
-
-@njit(cache=True)
-def late_forces(G, F, n_own, n_tot, pa, pb, S, S2, wi, wk, WS, wgx, wside, Wst, prm,
-                frictional, accs, dth, late, flags, buf):
-    """The rest of ``local_forces`` after ``early_forces`` and the ghosts' arrival: the
-    late pairs in list order, then the wall contacts."""
-    clear_forces(F, None, n_own, n_tot)
-    if frictional:
-        late_pairs_frictional(G, F, pa, pb, S, S2, prm, dth, late, flags, buf)
-    else:
-        late_pairs_frictionless(G, F, pa, pb, prm, late, flags, buf)
-    for a in range(accs.shape[0]):
-        for c in range(accs.shape[1]):
-            accs[a, c] = 0
-    wall_forces(G, F, wi, wk, WS, wgx, wside, Wst, prm, frictional, accs, dth, None)
 
 
 @njit(cache=True)

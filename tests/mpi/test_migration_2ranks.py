@@ -594,7 +594,7 @@ def test_halo_through_shared_memory_on_one_node():
     run_and_compare(ser, par, 200, every=25)
 
 
-# ---- the early pass of a step's pairs, and strip edges that follow the ranks' work ------
+# ---- strip edges that follow the ranks' work ----------------------------------------------
 def _dense_rows(seed, speed):
     """A box of touching grains with random motions: 11 rows of 11, 0.98 apart (radii
     0.5: every neighbour touches), many of them across both edges."""
@@ -609,25 +609,6 @@ def _dense_rows(seed, speed):
             rows.append((gid, x, y, v[0], v[1], v[2], 0.5 - 0.04 * rng.random()))
             gid += 1
     return rows
-
-
-@pytest.mark.parametrize("mu", [MU, 0.0])
-def test_early_pass_before_the_ghosts_equals_serial(mu):
-    """Without the energy audit a step computes the pairs that need no ghost while the
-    ghosts and the collective travel (``kernels.split``), and adds the border grains'
-    contributions in list order after: every grain, history and wall bit for bit the
-    serial run's, through rebuilds that drop the early work."""
-    ser, par = engines(_dense_rows(3, 0.3), L12, mu=mu, audit=False)
-    assert par.domain.shm, "the early pass runs with the shared-memory halo"
-    run_and_compare(ser, par, 400, every=40)
-    flags = par.late_flags
-    from mpigran.kernels.split import LATE_GHOST
-    kinds = (int(np.count_nonzero(flags & LATE_GHOST)),
-             int(np.count_nonzero((flags & LATE_GHOST) == 0)))
-    # both kinds of late pair occur: ghost pairs, and pairs of border grains without one
-    agree(kinds[0] > 0 and kinds[1] > 0, f"late pairs (ghost, other) {kinds}")
-    early = int(world().int_sum([par.domain.early_steps])[0])
-    agree(par.rebuilds > 5 and early > 2 * 300, f"rebuilds {par.rebuilds}, early {early}")
 
 
 def test_edges_follow_the_work_and_change_no_bit():
