@@ -8,6 +8,11 @@ figure is the median of the per-chunk speed ratios (quartiles beside it).
     git worktree add --detach /tmp/old HEAD~1
     python scaling/paired_ab.py /tmp/old jobs/bench/c100_shear.toml --chunk 500 --rounds 40
 
+Two scenes on one tree, drift cancelled the same way (issue 15's "frictionless at least
+1.3x frictional on the same 10^4 state"): the tree twice, overrides for the second only,
+
+    python scaling/paired_ab.py . jobs/bench/c100_shear.toml --set-new contact.mu=0
+
 The old tree's package is copied under another name (``mpigran_old``), so it must use
 relative imports only (it does). Both engines run the scene's first stage without the
 energy audit, as ``mpigran bench`` does with ``--set output.energy_audit=false``.
@@ -63,6 +68,8 @@ def main():
     ap.add_argument("--rounds", type=int, default=40, help="chunks per engine")
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--set-new", action="append", default=[], metavar="KEY=VALUE",
+                    help="an override of the new engine's scene only")
     a = ap.parse_args()
     tmp = tempfile.mkdtemp(prefix="paired_ab_")
     try:
@@ -70,7 +77,7 @@ def main():
                         os.path.join(tmp, "mpigran_old"))
         sys.path.insert(0, tmp)
         old, n = engine("mpigran_old", a.scene, a.set, a.warmup)
-        new, _ = engine("mpigran", a.scene, a.set, a.warmup)
+        new, _ = engine("mpigran", a.scene, a.set + a.set_new, a.warmup)
         t_old, t_new = [], []
         for r in range(a.rounds):
             pair = ((old, t_old), (new, t_new))
