@@ -18,7 +18,8 @@ from .kernels.integrate import (open_step, close_step, walls_open, walls_close,
                                 rebuild_needed, N_EXT)
 from .kernels.loop import local_forces
 from .kernels.neighbors import (id_set, keys_touching, pack_rows, unpack_rows,
-                                leaving_histories, kept_rows, fill_holes)
+                                leaving_histories, kept_rows, fill_holes, strip_owners,
+                                edge_ghosts)
 
 
 class World:
@@ -345,15 +346,17 @@ class StripDomain:
         (key, s) extended by what the migrants brought, and None."""
         g = e.grains
         n = g.n_own
-        dest = self.owner(g.C[:n, K.XREF])
+        dest = strip_owners(g.C, n, self.edges)
         away = dest != self.rank
-        far = away & ~np.isin(dest, [self.left, self.right, self.rank])
-        if self.world.any(far.any()):
-            bad = g.ids[:n][far]
-            from .engine import SimulationError
-            raise SimulationError(
-                f"step {e.step}: grain(s) {bad[:5].tolist()} moved farther than a strip "
-                "since the last neighbour-list build")
+        # on up to three strips every other strip is a neighbour: no grain can skip one
+        if self.P > 3:
+            far = away & (dest != self.left) & (dest != self.right)
+            if self.world.any(far.any()):
+                bad = g.ids[:n][far]
+                from .engine import SimulationError
+                raise SimulationError(
+                    f"step {e.step}: grain(s) {bad[:5].tolist()} moved farther than a "
+                    "strip since the last neighbour-list build")
         by_rows = history is None
         if by_rows:
             drow = np.full(g.n_tot, -1, np.int64)
@@ -414,22 +417,19 @@ class StripDomain:
         pair list is the same."""
         g = e.grains
         n = g.n_own
-        xr = g.C[:n, K.XREF]
         # a margin far above rounding and far below a grain
-        reach = g.G[:n, K.R] + (self.rmax + self.skin + 1e-9 * (self.L + 1.0))
-        near_lo = xr - self.lo < reach
-        near_hi = self.hi - xr < reach
-        sends = {r: np.zeros(n, bool) for r in self.neighbours}
-        if self.left != self.rank:
-            sends[self.left] |= near_lo
-        if self.right != self.rank:
-            sends[self.right] |= near_hi
+        add = self.rmax + self.skin + 1e-9 * (self.L + 1.0)
+        # the flags of the edges each neighbour faces (1: the low edge, 2: the high)
+        masks = [(1 if r == self.left else 0) | (2 if r == self.right else 0)
+                 for r in self.neighbours]
+        masks += [0] * (2 - len(masks))
+        ia, ib = edge_ghosts(g.G, g.C, n, float(self.lo), float(self.hi), add, self.rmax,
+                             1, 2, masks[0], masks[1])
         out = {}
         self.send_idx = {}
-        for r in self.neighbours:
-            idx = np.nonzero(sends[r])[0]
+        for r, idx in zip(self.neighbours, (ia, ib)):
             self.send_idx[r] = idx
-            out[r] = (g.ids[idx].copy(), g.G[idx].copy(), g.C[idx].copy())
+            out[r] = (g.ids[idx], g.G[idx], g.C[idx])
         received = self._exchange(out)
         start = n
         self.recv_slices = {}

@@ -582,32 +582,95 @@ def kept_rows(stay_mask, n):
 def leaving_histories(ids, wids, dest, r, pa, pb, S, wi, wk, WS):
     """(canonical pair key, s) of the histories that go with the grains migrating to
     rank r: the nonzero entries touching a row whose ``dest`` is r (-1 for rows that
-    stay, and for ghosts)."""
+    stay, and for ghosts). One pass over the lists, testing a byte per row (the rows
+    marked first: a few hundred of 10^5 leave at a build)."""
+    mark = np.zeros(dest.size, np.uint8)
+    for i in range(dest.size):
+        if dest[i] == r:
+            mark[i] = 1
+    # at most one entry per listed pair: the pages of the unused tail are never touched
+    keys = np.empty(pa.size + wi.size, np.int64)
+    s = np.empty(pa.size + wi.size)
     n = 0
     for k in range(pa.size):
-        if S[k] != 0.0 and (dest[pa[k]] == r or dest[pb[k]] == r):
-            n += 1
+        if mark[pa[k]] | mark[pb[k]]:
+            if S[k] != 0.0:
+                a = ids[pa[k]]
+                b = ids[pb[k]]
+                keys[n] = min(a, b) * KEY_SHIFT + max(a, b)
+                s[n] = S[k]
+                n += 1
     for k in range(wi.size):
-        if WS[k] != 0.0 and dest[wi[k]] == r:
-            n += 1
-    keys = np.empty(n, np.int64)
-    s = np.empty(n)
-    n = 0
-    for k in range(pa.size):
-        if S[k] != 0.0 and (dest[pa[k]] == r or dest[pb[k]] == r):
-            a = ids[pa[k]]
-            b = ids[pb[k]]
-            keys[n] = min(a, b) * KEY_SHIFT + max(a, b)
-            s[n] = S[k]
-            n += 1
-    for k in range(wi.size):
-        if WS[k] != 0.0 and dest[wi[k]] == r:
+        if mark[wi[k]] and WS[k] != 0.0:
             a = ids[wi[k]]
             b = wids[wk[k]]
             keys[n] = min(a, b) * KEY_SHIFT + max(a, b)
             s[n] = WS[k]
             n += 1
-    return keys, s
+    return keys[:n].copy(), s[:n].copy()
+
+
+@njit(cache=True)
+def strip_owners(C, n, edges):
+    """The rank whose strip [edges[r], edges[r + 1]) holds each of the first n rows'
+    reference x (``StripDomain.owner`` of XREF, in one pass over the rows)."""
+    P = edges.size - 1
+    dest = np.empty(n, np.int64)
+    for i in range(n):
+        x = C[i, XREF]
+        lo = 0
+        hi = P - 1
+        # the last edge index e in [1, P-1] with edges[e] <= x, by bisection
+        while lo < hi:
+            mid = (lo + hi + 1) >> 1
+            if edges[mid] <= x:
+                lo = mid
+            else:
+                hi = mid - 1
+        dest[i] = lo
+    return dest
+
+
+@njit(cache=True)
+def edge_ghosts(G, C, n, lo, hi, add, rmax, lo_mask, hi_mask, mask_a, mask_b):
+    """The rows of the first n (owned) grains within R_i + ``add`` of the strip's low
+    edge (flag ``lo_mask``) or high edge (``hi_mask``) at their reference x, as two
+    ascending index lists: the rows whose flags meet ``mask_a``, and ``mask_b`` (the two
+    neighbour strips; one list when both edges face the same one). A grain's radius is
+    read only when it lies within ``rmax`` + ``add`` of an edge (the pass is bound by
+    the rows it loads)."""
+    na = 0
+    nb = 0
+    code = np.zeros(n, np.uint8)
+    far = rmax + add
+    for i in range(n):
+        xr = C[i, XREF]
+        if xr - lo >= far and hi - xr >= far:
+            continue
+        reach = G[i, R] + add
+        c = 0
+        if xr - lo < reach:
+            c |= lo_mask
+        if hi - xr < reach:
+            c |= hi_mask
+        code[i] = c
+        if c & mask_a:
+            na += 1
+        if c & mask_b:
+            nb += 1
+    ia = np.empty(na, np.int64)
+    ib = np.empty(nb, np.int64)
+    na = 0
+    nb = 0
+    for i in range(n):
+        c = code[i]
+        if c & mask_a:
+            ia[na] = i
+            na += 1
+        if c & mask_b:
+            ib[nb] = i
+            nb += 1
+    return ia, ib
 
 
 @njit(cache=True)
