@@ -229,8 +229,8 @@ class StripDomain:
         new = w + 0.5 * (target - w)
         wmin = max(0.5 * self.width, self.halo * (1.0 + 1e-6))
         edges = np.concatenate([[0.0], np.cumsum(new)])
-        step = 0.25 * self.halo
-        edges[1:-1] = np.clip(edges[1:-1], self.edges[1:-1] - step, self.edges[1:-1] + step)
+        most = 0.25 * self.halo
+        edges[1:-1] = np.clip(edges[1:-1], self.edges[1:-1] - most, self.edges[1:-1] + most)
         edges[-1] = self.L
         if np.diff(edges).min() < wmin:
             return False

@@ -620,7 +620,7 @@ def strip_owners(C, n, edges):
         x = C[i, XREF]
         lo = 0
         hi = P - 1
-        # the last edge index e in [1, P-1] with edges[e] <= x, by bisection
+        # the last edge index e in [1, P-1] with edges[e] <= x (0 if none), by bisection
         while lo < hi:
             mid = (lo + hi + 1) >> 1
             if edges[mid] <= x:
