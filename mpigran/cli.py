@@ -85,10 +85,12 @@ def cmd_run(args):
     if not finished:
         # stopped by SIGTERM after writing its checkpoint: not a finished run (128 + 15,
         # what a shell reports for a job ended by SIGTERM), so that a batch system or a
-        # sweep driver knows to continue it with --restart
-        print(f"mpigran: stopped by SIGTERM at step {sim.engine.step}; continue with "
-              f"mpigran run --restart {os.path.join(sim.out_dir, 'checkpoint.h5')}",
-              file=sys.stderr)
+        # sweep driver knows to continue it with --restart (said once, by rank 0: the
+        # others hold no run directory)
+        if sim.world.root:
+            print(f"mpigran: stopped by SIGTERM at step {sim.engine.step}; continue with "
+                  f"mpigran run --restart {os.path.join(sim.out_dir, 'checkpoint.h5')}",
+                  file=sys.stderr)
         return 143
     return 0
 
