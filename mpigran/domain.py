@@ -17,7 +17,8 @@ from .kernels import layout as K
 from .kernels.integrate import (open_step, close_step, walls_open, walls_close,
                                 rebuild_needed, N_EXT)
 from .kernels.loop import local_forces
-from .kernels.neighbors import (id_set, keys_touching, pack_rows, unpack_rows,
+from .kernels.neighbors import (id_set, keys_touching, pack_rows, pack_rows_at,
+                                ghost_slots, unpack_rows,
                                 leaving_histories, kept_rows, fill_holes, strip_owners,
                                 edge_ghosts)
 
@@ -187,8 +188,9 @@ class StripDomain:
 
     # ---- layout ----------------------------------------------------------------------
     def owner(self, x):
-        """The rank whose strip holds each x in [0, L)."""
-        return np.searchsorted(self.edges[1:-1], np.asarray(x), side="right")
+        """The rank whose strip holds each x in [0, L) (an array's shape, or a scalar's)."""
+        a = np.asarray(x, np.float64)
+        return strip_owners(a.reshape(-1), self.edges).reshape(a.shape)
 
     def rebalance(self, step):
         """Move the strip edges so that every rank's compute time per step would be
@@ -299,6 +301,8 @@ class StripDomain:
         self._win_cap = cap
         buf, _ = self._win.Shared_query(self._node.Get_rank())
         self._own_view = np.frombuffer(buf, np.float64).reshape(2, nslot, cap, _NFWD)
+        # the same, each parity's slots as one flat table (``ghost_slots``' places)
+        self._own_flat = self._own_view.reshape(2, nslot * cap, _NFWD)
         self._peer_views = {}
         for r in self.neighbours:
             rb, _ = self._win.Shared_query(self._node_rank[r])
@@ -307,13 +311,13 @@ class StripDomain:
             # the slot of r's window that holds this rank's ghosts
             self._peer_views[r] = view[:, slots.index(self.rank)]
 
-    def shm_pack(self, e, parity):
-        """Write the rows each neighbour needs into this rank's window (after the drift,
-        before the step's collective)."""
-        g = e.grains
-        for j, r in enumerate(self.neighbours):
-            idx = self.send_idx[r]
-            pack_rows(g.G, idx, _NFWD, self._own_view[parity, j, :idx.size])
+    def shm_pack_rest(self, e, parity):
+        """After a fused ``close_step`` that wrote each ghost's row into this rank's
+        window (``_slot``), the rows a second neighbour also needs; then the window is
+        published (before the step's collective)."""
+        if self._dup_rows.size:
+            pack_rows_at(e.grains.G, self._dup_rows, self._dup_at, _NFWD,
+                         self._own_flat[parity])
         self._win.Sync()
 
     def shm_unpack(self, e, parity):
@@ -346,7 +350,7 @@ class StripDomain:
         (key, s) extended by what the migrants brought, and None."""
         g = e.grains
         n = g.n_own
-        dest = strip_owners(g.C, n, self.edges)
+        dest = strip_owners(g.C[:n, K.XREF], self.edges)
         away = dest != self.rank
         # on up to three strips every other strip is a neighbour: no grain can skip one
         if self.P > 3:
@@ -449,6 +453,10 @@ class StripDomain:
                           for r in self.neighbours}
         if self.shm:
             self._shm_fit()
+            lists = [self.send_idx[r] for r in self.neighbours]
+            lists += [np.zeros(0, np.int64)] * (2 - len(lists))
+            self._slot, self._dup_rows, self._dup_at = ghost_slots(n, lists[0], lists[1],
+                                                                   self._win_cap)
 
     def _exchange(self, out):
         """Send one object to each neighbour and receive one from each (pickled: only at
@@ -535,16 +543,21 @@ class StripDomain:
                          e.audit_rows, clear_from)
             e.step += 1
             last = k == nsteps - 1
-            close_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional, not last, True,
-                       e.audit_rows, ext)
+            if not last and self.shm:
+                # the next step's ghost rows go to this rank's window as the pass
+                # writes them, read by the neighbours after this step's collective; two
+                # buffers by parity, so a write never meets a read
+                close_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional, True, True,
+                           e.audit_rows, ext, self._slot, self._own_flat[e.step % 2])
+            else:
+                close_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional, not last, True,
+                           e.audit_rows, ext)
             send[:nacc] = e.accs
             if not last:
                 ext_send[:] = ext
             t3 = clock()
             if not last and self.shm:
-                # the next step's ghost rows, read by the neighbours after this
-                # collective; two buffers by parity, so a write never meets a read
-                self.shm_pack(e, e.step % 2)
+                self.shm_pack_rest(e, e.step % 2)
             t3b = clock()
             tm["halo"] += t3b - t3
             self.comm.Allgather(send, recv)

@@ -98,6 +98,7 @@ class Engine:
         prm[K.P_SKIN] = skin
         prm[K.P_WALLR] = walls.radius
         prm[K.P_CELL] = 2.0 * rmax + skin
+        self.rmax = float(rmax)
         prm[K.P_Y0] = y_origin
         self.prm = prm
         # a frictionless scene carries no spin and no history
@@ -220,7 +221,7 @@ class Engine:
                                                  self.prm, self.skin, xo, width, periodic,
                                                  self._rsplit)
         self.wi, self.wk = find_wall_pairs(g.G, g.C, g.n_own, w.gx, w.start, w.ids, w.state,
-                                           self.L, w.radius, self.skin)
+                                           self.L, w.radius, self.skin, self.rmax)
         self.S = np.zeros(self.pa.size)
         self.WS = np.zeros(self.wi.size)
         if carry is not None:

@@ -38,3 +38,21 @@ def test_three_and_four_ranks_equal_one(tmp_path, shear):
         b = open_run(tmp_path / f"p{n}")
         assert b.attrs["ranks"] == n, "mpiexec must be MPICH's, not another MPI's"
         assert_same_run(tmp_path / "ser", tmp_path / f"p{n}", f"{n} ranks")
+
+
+@pytest.mark.skipif(not os.path.exists(MPIEXEC), reason="no mpiexec beside this Python")
+def test_strips_narrower_than_two_halos_equal_one(tmp_path):
+    """An 8x8 layer on 3 ranks: strips (~2.8 wide) narrower than twice the reach of a
+    ghost (R_i + R_max + skin, up to ~2), so some grains are ghosts of both neighbours
+    and their rows go to two places of the shared window at every step
+    (``ghost_slots``' second places); every bit is the serial run's."""
+    scene = sheared_layer("shear_cvbc", n_side=8, steps=600)
+    sp = write_scene(tmp_path / "scene.toml", scene)
+    sim = Simulation(scene, tmp_path / "ser", world=self_world(), progress=False)
+    sim.run()
+    sim.close()
+    r = run_mpi(3, sp, tmp_path / "p3")
+    assert r.returncode == 0, r.stderr
+    b = open_run(tmp_path / "p3")
+    assert b.attrs["ranks"] == 3, "mpiexec must be MPICH's, not another MPI's"
+    assert_same_run(tmp_path / "ser", tmp_path / "p3", "3 narrow strips")

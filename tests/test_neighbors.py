@@ -321,3 +321,65 @@ def test_kept_rows_is_the_map_of_fill_holes():
         want = np.full(n, -1)
         want[A[:m, 0]] = np.arange(m)
         assert m == stay.sum() and np.array_equal(kept_rows(stay, n), want)
+
+
+def test_ghost_slots_places_every_sent_row_once_per_neighbour():
+    """Each row of the two send lists lands at its place in the flat window (list 0 at
+    k, list 1 at cap + k): first places through ``slot``, a row in both lists with its
+    second place among the extra (rows, places)."""
+    from mpigran.kernels.neighbors import ghost_slots
+    rng = np.random.default_rng(4)
+    n, cap = 200, 64
+    idx0 = rng.choice(n, 40, replace=False)
+    idx1 = np.concatenate([idx0[:7], rng.choice(np.setdiff1d(np.arange(n), idx0), 30,
+                                                replace=False)])
+    rng.shuffle(idx1)
+    slot, rows, at = ghost_slots(n, idx0, idx1, cap)
+    places = {}
+    for i in range(n):
+        if slot[i] >= 0:
+            places.setdefault(i, []).append(slot[i])
+    for i, a in zip(rows, at):
+        places.setdefault(i, []).append(a)
+    want = {}
+    for k, i in enumerate(idx0):
+        want.setdefault(i, []).append(k)
+    for k, i in enumerate(idx1):
+        want.setdefault(i, []).append(cap + k)
+    assert {i: sorted(v) for i, v in places.items()} == {i: sorted(v) for i, v in want.items()}
+    assert rows.size == 7
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_wall_pairs_are_the_brute_force_candidates(seed):
+    """Grain-wall candidates: every (grain, wall grain) whose reference positions are
+    closer than R_i + r_w + skin, grouped by grain in row order and by wall id within a
+    grain; passing the radius bound (grains far from both walls skipped on position
+    alone) changes nothing."""
+    from mpigran.kernels.neighbors import find_wall_pairs
+    from mpigran.walls import Walls
+    G, C, ids, prm, L = broad_packing(1500, seed)
+    n = ids.size
+    w = Walls.regular(L, 0.3, L - 0.4, 1.0, 10 ** 6, 1.0)
+    w.state[:, K.WOFF] = w.state[:, K.WOFFREF] = [0.37, -0.21]
+    rw = w.radius
+    # the largest grains just within reach of a wall grain, straight above or below
+    # it: the grains a radius bound that ignored part of the reach would miss
+    rmax = G[:, K.R].max()
+    for k, (s, f) in enumerate([(0, 0.3), (0, 0.6), (0, 0.95), (1, 0.5), (1, 0.97)]):
+        j = w.start[s] + 3 * k
+        G[k, K.R] = rmax
+        C[k, K.XREF] = (w.gx[j] + w.state[s, K.WOFFREF]) % L
+        C[k, K.YREF] = w.state[s, K.WYREF] + (1 - 2 * s) * (rmax + rw + f * SKIN)
+    side = np.repeat([0, 1], np.diff(w.start))
+    dx = C[:n, None, K.XREF] - (w.gx[None, :] + w.state[side, K.WOFFREF][None, :])
+    dx -= L * np.rint(dx / L)
+    dy = C[:n, None, K.YREF] - w.state[side, K.WYREF][None, :]
+    reach = G[:n, K.R, None] + rw + SKIN
+    gi, wj = np.nonzero(dx * dx + dy * dy < reach * reach)
+    order = np.lexsort((w.ids[wj], gi))
+    want = (gi[order], wj[order])
+    assert want[0].size > 50
+    for rmax in (np.inf, float(G[:, K.R].max())):
+        wi, wk = find_wall_pairs(G, C, n, w.gx, w.start, w.ids, w.state, L, rw, SKIN, rmax)
+        assert np.array_equal(wi, want[0]) and np.array_equal(wk, want[1]), rmax

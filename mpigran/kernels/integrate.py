@@ -97,7 +97,8 @@ def rebuild_needed(ext, Wst, skin, cap):
 
 
 @njit(cache=True, error_model="numpy")
-def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None, ext=None):
+def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None, ext=None, slot=None,
+               sbuf=None):
     """Turn the accumulated contact forces into totals (contacts, then the background
     viscous force), close the step with a half kick and, if ``fused``, open the next
     (half kick, drift, wrap), leaving the extremes of the displacements since the last
@@ -114,7 +115,13 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None, ext=None):
     evaluation (the totals are spent by then): one pass over F less per step.
 
     ``A``: the audit rows when the force kernels accumulate the energy audit, or None:
-    numba then compiles a pass that neither books nor clears them."""
+    numba then compiles a pass that neither books nor clears them.
+
+    ``slot``, ``sbuf`` (several ranks, a fused pass): owned row i with ``slot[i]`` >= 0
+    is a neighbour's ghost, and its new X, Y, VX, VY, W go to ``sbuf[slot[i]]`` while
+    the row is in cache (a gather of the border rows after the pass would fetch each
+    from memory again: the halo's cost, docs/BENCHMARKS.md). None: numba compiles a
+    pass without it."""
     h = 0.5 * prm[P_DT]
     dt = prm[P_DT]
     L = prm[P_L]
@@ -177,6 +184,14 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None, ext=None):
         G[i, VY] = vy
         if frictional:
             G[i, W] = w
+        if slot is not None and fused:
+            s = slot[i]
+            if s >= 0:
+                sbuf[s, X] = G[i, X]
+                sbuf[s, Y] = G[i, Y]
+                sbuf[s, VX] = vx
+                sbuf[s, VY] = vy
+                sbuf[s, W] = G[i, W]
     if ext is not None:
         _store_extremes(ext, x0, x1, y0, y1, m2)
 

@@ -611,19 +611,20 @@ def leaving_histories(ids, wids, dest, r, pa, pb, S, wi, wk, WS):
 
 
 @njit(cache=True)
-def strip_owners(C, n, edges):
-    """The rank whose strip [edges[r], edges[r + 1]) holds each of the first n rows'
-    reference x (``StripDomain.owner`` of XREF, in one pass over the rows)."""
+def strip_owners(x, edges):
+    """The rank whose strip [edges[r], edges[r + 1]) holds each x (reference x of the
+    rows, in one pass; ``StripDomain.owner``)."""
     P = edges.size - 1
+    n = x.size
     dest = np.empty(n, np.int64)
     for i in range(n):
-        x = C[i, XREF]
+        xi = x[i]
         lo = 0
         hi = P - 1
         # the last edge index e in [1, P-1] with edges[e] <= x (0 if none), by bisection
         while lo < hi:
             mid = (lo + hi + 1) >> 1
-            if edges[mid] <= x:
+            if edges[mid] <= xi:
                 lo = mid
             else:
                 hi = mid - 1
@@ -717,27 +718,33 @@ def _lower_bound(a, lo, hi, v):
     return lo
 
 
-def find_wall_pairs(G, C, n_own, wgx, wstart, wids, Wst, L, rw, skin):
-    """Candidate contacts of owned grains with wall grains (see ``_wall_pairs``)."""
+def find_wall_pairs(G, C, n_own, wgx, wstart, wids, Wst, L, rw, skin, rmax=np.inf):
+    """Candidate contacts of owned grains with wall grains (see ``_wall_pairs``).
+    ``rmax``: a bound on the grains' radii (a grain farther than rmax + rw + skin from
+    both walls is passed over without reading its radius)."""
     cap = 2 * wgx.size + 16
     while True:
         wi = np.empty(cap, np.int64)
         wk = np.empty(cap, np.int64)
-        n = _wall_pairs(G, C, n_own, wgx, wstart, wids, Wst, L, rw, skin, wi, wk)
+        n = _wall_pairs(G, C, n_own, wgx, wstart, wids, Wst, L, rw, skin, rmax, wi, wk)
         if n <= cap:
             return wi[:n], wk[:n]
         cap = n
 
 
 @njit(cache=True)
-def _wall_pairs(G, C, n_own, wgx, wstart, wids, Wst, L, rw, skin, wi, wk):
+def _wall_pairs(G, C, n_own, wgx, wstart, wids, Wst, L, rw, skin, rmax, wi, wk):
     """Candidate contacts of owned grains with wall grains from reference positions,
     grouped by grain in memory order and by wall id within a grain; wall grains of side
     s are [wstart[s], wstart[s+1]). A side's grains are looked up in a window of their
     base x sorted once, so the cost grows with the grains near the walls, not with their
     product with the wall length. Fills wi, wk up to their size and returns the number of
-    candidates (the caller retries if it is larger)."""
+    candidates (the caller retries if it is larger). A grain farther from both walls'
+    lines than rmax + rw + skin is skipped on its position alone (the sum is formed as
+    each grain's reach is, so the bound is exact): at 10^6 grains the radius read (a
+    line of G per grain) was half of this pass's time."""
     nwall = wgx.size
+    far = rmax + rw + skin
     sx = np.empty(nwall)
     sj = np.empty(nwall, np.int64)
     for side in range(wstart.size - 1):
@@ -751,6 +758,12 @@ def _wall_pairs(G, C, n_own, wgx, wstart, wids, Wst, L, rw, skin, wi, wk):
     nwp = 0
     cand = np.empty(nwall + 1, np.int64)
     for i in range(n_own):
+        yi = C[i, YREF]
+        near = False
+        for side in range(wstart.size - 1):
+            near |= abs(yi - Wst[side, WYREF]) < far
+        if not near:
+            continue
         ri = G[i, R] + rw + skin
         nc = 0
         for side in range(wstart.size - 1):
@@ -970,6 +983,40 @@ def pack_rows(A, idx, ncol, buf):
     for k in range(idx.size):
         for c in range(ncol):
             buf[k, c] = A[idx[k], c]
+
+
+@njit(cache=True)
+def pack_rows_at(A, idx, at, ncol, buf):
+    """buf[at[k]] = A[idx[k], :ncol]."""
+    for k in range(idx.size):
+        for c in range(ncol):
+            buf[at[k], c] = A[idx[k], c]
+
+
+@njit(cache=True)
+def ghost_slots(n_own, idx0, idx1, cap):
+    """Where each owned row goes in a flat send buffer of two slots of ``cap`` rows
+    (``idx0``, ``idx1``: the rows sent to each neighbour, in order): slot[i] = the
+    first place of row i, -1 if it is no ghost; a row sent to both neighbours (a strip
+    narrower than two halos) has its second place in (rows, places)."""
+    slot = np.full(n_own, -1, np.int64)
+    nd = 0
+    for k in range(idx0.size):
+        slot[idx0[k]] = k
+    for k in range(idx1.size):
+        if slot[idx1[k]] >= 0:
+            nd += 1
+        else:
+            slot[idx1[k]] = cap + k
+    rows = np.empty(nd, np.int64)
+    at = np.empty(nd, np.int64)
+    d = 0
+    for k in range(idx1.size):
+        if slot[idx1[k]] != cap + k:
+            rows[d] = idx1[k]
+            at[d] = cap + k
+            d += 1
+    return slot, rows, at
 
 
 @njit(cache=True)
