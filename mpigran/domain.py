@@ -311,6 +311,15 @@ class StripDomain:
             # the slot of r's window that holds this rank's ghosts
             self._peer_views[r] = view[:, slots.index(self.rank)]
 
+    def shm_pack(self, e, parity):
+        """Gather every ghost's row into this rank's window and publish it (the opening
+        drift of a run of steps, which has no fused pass to write them)."""
+        g = e.grains
+        for j, r in enumerate(self.neighbours):
+            idx = self.send_idx[r]
+            pack_rows(g.G, idx, _NFWD, self._own_view[parity, j, :idx.size])
+        self._win.Sync()
+
     def shm_pack_rest(self, e, parity):
         """After a fused ``close_step`` that wrote each ghost's row into this rank's
         window (``_slot``), the rows a second neighbour also needs; then the window is
@@ -512,11 +521,17 @@ class StripDomain:
         open_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional, ext)
         walls_open(w.state, e.prm)
         t1 = clock()
+        if self.shm:
+            # the first step's ghost rows, read after this collective (two-sided
+            # messages here cost ~4.5 ms on MPICH's shared-memory path, a window 50 µs)
+            self.shm_pack(e, e.step % 2)
+        t1b = clock()
         self.comm.Allreduce(ext, self._ext_all, op=MPI.MAX)
         need = rebuild_needed(self._ext_all, w.state, skin, cap)
         t2 = clock()
         tm["compute"] += t1 - t0
-        tm["reduce"] += t2 - t1
+        tm["halo"] += t1b - t1
+        tm["reduce"] += t2 - t1b
         send = self._step_send
         recv = self._step_recv
         nacc = e.accs.shape[0]
@@ -529,7 +544,7 @@ class StripDomain:
                 t2 = clock()
                 tm["rebuild"] += t2 - t1
             else:
-                if k == 0 or not self.shm:
+                if not self.shm:
                     self.forward(e)
                 else:
                     self.shm_unpack(e, e.step % 2)
