@@ -16,6 +16,13 @@ def warm():
     from .state import make_grains
     from .walls import Walls
     from .domain import self_world
+    from .kernels.integrate import close_step, N_EXT
+    from .kernels.neighbors import (strip_owners, ghost_slots, pack_rows, pack_rows_at,
+                                    unpack_rows, edge_ghosts, kept_rows, keys_touching,
+                                    id_set, leaving_histories, row_maps, fill_holes,
+                                    history_table, lookup_new_rows)
+    from .kernels.measure import worst_overlap, insane_grains
+    from .kernels.exact import exact_partials
     w1 = self_world()
     n = 6
     x = np.linspace(1.0, 9.0, n)
@@ -34,9 +41,51 @@ def warm():
         energies(e, w1)
         coordination(e, w1)
         contact_forces(e)
-    # the multi-rank reduction of the wall forces (not reached on one rank)
+        # the pass of several ranks, which writes the ghosts' rows as it goes
+        slot = np.full(e.grains.n_own, -1, np.int64)
+        slot[0] = 1
+        gg = e.grains
+        close_step(gg.G, e.F, gg.C, gg.n_own, e.prm, e.frictional, True, True,
+                   e.audit_rows, np.empty(N_EXT), slot, np.zeros((4, 5)))
+        close_step(gg.G, e.F, gg.C, gg.n_own, e.prm, e.frictional, False, True,
+                   e.audit_rows, np.empty(N_EXT))
+        # a migration's histories, by rows and by keys, and the rows' maps after it
+        nt = gg.n_tot
+        leaving_histories(gg.ids, walls.ids, np.full(nt, -1, np.int64), 1, e.pa, e.pb,
+                          e.S, e.wi, e.wk, e.WS)
+        row_maps(gg.ids[:nt].copy(), gg.n_own, np.arange(gg.n_own), gg.ids, nt)
+        keep = np.ones(gg.n_own, np.bool_)
+        for arr in (gg.G, gg.ids.reshape(-1, 1)):
+            fill_holes(arr, keep, gg.n_own)
+        tk, ts = history_table(np.array([5, 7], np.int64), np.array([0.1, 0.2]))
+        found = np.zeros(tk.size, np.bool_)
+        new = np.zeros(nt, np.bool_)
+        lookup_new_rows(new, gg.ids, gg.ids, e.pa, e.pb, tk, ts, e.S, found, False)
+        lookup_new_rows(new, gg.ids, walls.ids, e.wi, e.wk, tk, ts, e.WS, found, True)
+        # the run's checks of a state (an initial one's overlaps, every grain's sanity)
+        worst_overlap(gg.G, gg.n_own, e.pa, e.pb, e.wi, e.wk, walls.gx, walls.side,
+                      walls.state, e.prm)
+        insane_grains(gg.G, gg.n_own, walls.state[0, K.WY], walls.state[1, K.WY])
+    # the multi-rank kernels (not reached on one rank): the wall forces' reduction, the
+    # owners, the ghost rows' places and copies
     from .kernels.exact import fix_merge_ranks, FIX_LEN
     fix_merge_ranks(np.zeros((2, 4, FIX_LEN), np.int64), np.zeros((2, K.NW)), K.WFX, K.WFY)
+    # as the step's collective hands them over: the accumulator rows of a wider table
+    fix_merge_ranks(np.zeros((2, 6, FIX_LEN), np.int64)[:, :4], np.zeros((2, K.NW)), K.WFX,
+                    K.WFY)
+    rows = np.arange(3, dtype=np.int64)
+    edges = np.array([0.0, 5.0, 10.0])
+    strip_owners(g.C[:, K.XREF], edges)
+    strip_owners(np.array([1.0, 6.0]), edges)
+    buf = np.zeros((8, 5))
+    slot, dup, at = ghost_slots(n, rows, rows + 1, 4)
+    pack_rows(g.G, rows, 5, buf)
+    pack_rows_at(g.G, dup, at, 5, buf)
+    unpack_rows(g.G, 0, 5, buf[:3])
+    edge_ghosts(g.G, g.C, n, 0.0, 5.0, 1.0, 0.5, 1, 2, 3, 0)
+    kept_rows(np.ones(n, np.bool_), n)
+    keys_touching(np.zeros(2, np.int64), id_set(g.ids[:2].copy()))
+    exact_partials(np.zeros(3))
     from . import kernel_cache_dir
     return kernel_cache_dir()
 
