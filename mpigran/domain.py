@@ -528,6 +528,7 @@ class StripDomain:
         t1b = clock()
         self.comm.Allreduce(ext, self._ext_all, op=MPI.MAX)
         need = rebuild_needed(self._ext_all, w.state, skin, cap)
+        moved2 = float(self._ext_all[4])
         t2 = clock()
         tm["compute"] += t1 - t0
         tm["halo"] += t1b - t1
@@ -540,7 +541,7 @@ class StripDomain:
         for k in range(nsteps):
             t1 = clock()
             if need:
-                e.rebuild()
+                e.rebuild(moved2=moved2)
                 t2 = clock()
                 tm["rebuild"] += t2 - t1
             else:
@@ -582,7 +583,9 @@ class StripDomain:
             if not last:
                 walls_open(w.state, e.prm)
                 allx = recv[:, nacc:].reshape(self.P, -1)[:, :N_EXT].view(np.float64)
-                need = rebuild_needed(allx.max(axis=0), w.state, skin, cap)
+                gext = allx.max(axis=0)
+                need = rebuild_needed(gext, w.state, skin, cap)
+                moved2 = float(gext[4])
             t5 = clock()
             tm["compute"] += (t3 - t2) + (t5 - t4)
             tm["reduce"] += t4 - t3b

@@ -163,10 +163,13 @@ class Engine:
             return 0.0, self.L, True
         return self.domain.cell_range()
 
-    def rebuild(self, history=None, from_refs=False):
+    def rebuild(self, history=None, from_refs=False, moved2=None):
         """New neighbour lists from the current positions, or, with ``from_refs``, from
         the reference positions of the last build (a restart rebuilds exactly the list
-        the interrupted run had)."""
+        the interrupted run had). ``moved2``: the largest squared displacement of any
+        grain (on any rank) since the last build, when the caller has it from the step's
+        extremes (``rebuild_needed``'s); the far-jump check then needs no pass over the
+        grains and no collective."""
         g, w = self.grains, self.walls
         carry = None
         will_sort = self._unsorted + 1 >= SORT_EVERY
@@ -180,9 +183,12 @@ class Engine:
                 history = _NO_HISTORY
         if not from_refs:
             n = g.n_own
-            jump = max_jump2(g.G, g.C, n, self.L) > self.prm[K.P_CELL] ** 2
-            if self.domain is not None:
-                jump = self.domain.world.any(jump)
+            if moved2 is not None:
+                jump = moved2 > self.prm[K.P_CELL] ** 2
+            else:
+                jump = max_jump2(g.G, g.C, n, self.L) > self.prm[K.P_CELL] ** 2
+                if self.domain is not None:
+                    jump = self.domain.world.any(jump)
             if jump:
                 dx = g.G[:n, K.X] - g.C[:n, K.XREF]
                 dx -= self.L * np.rint(dx / self.L)
@@ -369,15 +375,15 @@ class Engine:
         remaining = int(nsteps)
         phase = 0
         while remaining > 0:
-            done, status = _advance(g.G, self.F, g.C, g.n_own, self.pa, self.pb, self.S,
-                                    self.wi, self.wk, self.WS, w.gx, w.side, w.state,
-                                    self.prm, self.frictional, self.accs, remaining, phase,
-                                    self.audit_rows)
+            done, status, moved2 = _advance(g.G, self.F, g.C, g.n_own, self.pa, self.pb,
+                                            self.S, self.wi, self.wk, self.WS, w.gx, w.side,
+                                            w.state, self.prm, self.frictional, self.accs,
+                                            remaining, phase, self.audit_rows)
             remaining -= done
             self.step += done
             if status == REBUILD:
                 t0 = time.perf_counter()
-                self.rebuild()
+                self.rebuild(moved2=moved2)
                 self.rebuild_seconds += time.perf_counter() - t0
                 phase = 1
             else:

@@ -926,3 +926,23 @@ def test_prime_does_not_advance_shear_history():
     e.prime()
     np.testing.assert_array_equal(e.S, s0)
     np.testing.assert_array_equal(e.F, F0)
+
+
+@pytest.mark.parametrize("how", ["advance", "rebuild"])
+def test_grain_moving_farther_than_a_cutoff_between_builds_stops_the_run(how):
+    """A grain that moved more than a neighbour cutoff (2 R_max + skin = 1.2 here) since
+    the last build may have passed partners no list holds: the rebuild refuses, naming
+    it. Through ``advance`` the rebuild takes the largest displacement from the step's
+    own extremes (no pass of its own); called directly it measures it. One step of
+    v dt = 1.5 > 1.2 from a standing start; a grain that moved 1.1 (under the cutoff)
+    rebuilds without complaint."""
+    from mpigran.engine import SimulationError
+    x, y, r = [2.0, 8.0, 14.0], [5.0, 5.0, 5.0], [0.5, 0.5, 0.5]
+    e = make_engine(x, y, r, L=20.0, dt=0.1, vx=[0.0, 15.0, 0.0])
+    if how == "rebuild":
+        e.grains.G[1, K.X] += 1.1
+        e.rebuild()
+        e.grains.G[1, K.X] += 1.5
+    with pytest.raises(SimulationError, match=r"grain\(s\) \[1\] moved farther than a "
+                                              r"neighbour cutoff"):
+        e.advance(1) if how == "advance" else e.rebuild()

@@ -48,10 +48,12 @@ def advance(G, F, C, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictio
     """Advance ``nsteps`` whole steps from a synchronised state (phase 0) or from a state
     drifted and rebuilt but awaiting its forces (phase 1). Stops early, drifted, when the
     lists may miss a contact (``rebuild_needed``). ``A``: the audit rows, or None for a loop
-    without the energy audit. Returns (steps completed, DONE or REBUILD)."""
+    without the energy audit. Returns (steps completed, DONE or REBUILD, the largest
+    squared displacement since the last build: at REBUILD that of the drifted positions
+    the rebuild will see, which spares the rebuild its own pass over the grains)."""
     done = 0
     if nsteps <= 0:
-        return 0, DONE
+        return 0, DONE, 0.0
     skin = prm[P_SKIN]
     cap = 0.5 * prm[P_CELL]
     ext = np.empty(N_EXT)
@@ -59,7 +61,7 @@ def advance(G, F, C, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictio
         open_step(G, F, C, n_own, prm, frictional, ext)
         walls_open(Wst, prm)
         if rebuild_needed(ext, Wst, skin, cap):
-            return 0, REBUILD
+            return 0, REBUILD, ext[4]
     clear_from = 0
     while True:
         local_forces(G, F, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictional,
@@ -70,9 +72,9 @@ def advance(G, F, C, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictio
         if done == nsteps:
             close_step(G, F, C, n_own, prm, frictional, False, True, A, ext)
             walls_close(Wst, prm)
-            return done, DONE
+            return done, DONE, ext[4]
         close_step(G, F, C, n_own, prm, frictional, True, True, A, ext)
         walls_close(Wst, prm)
         walls_open(Wst, prm)
         if rebuild_needed(ext, Wst, skin, cap):
-            return done, REBUILD
+            return done, REBUILD, ext[4]
