@@ -8,6 +8,7 @@ wall-force reduction in between (``domain.py``). Either way the arithmetic per g
 per pair is the same, which is what makes trajectories rank-count invariant.
 """
 import math
+import os
 import time
 
 import numpy as np
@@ -20,7 +21,8 @@ from .kernels.contact import affine_shear as _affine_shear
 from .kernels.neighbors import (find_pairs, split_radius, find_wall_pairs, owned_order,
                                 carry_pair_history, carry_wall_history,
                                 history_table, lookup_history, max_jump2, id_set,
-                                lost_histories, row_maps, lookup_new_rows)
+                                lost_histories, row_maps, lookup_new_rows, filter_pairs,
+                                carry_by_master, displacement_extremes)
 
 
 def history_rows(ids, n, pa, pb, S, wi, wk, WS, wall_ids):
@@ -82,7 +84,7 @@ class Engine:
 
     def __init__(self, grains, walls, length, kn, ks, gamma, mu, dt, skin,
                  clamp_attraction=False, history=None, domain=None, rmax=None,
-                 y_origin=0.0, from_refs=False, prime=True, audit=True):
+                 y_origin=0.0, from_refs=False, prime=True, audit=True, master_skin=None):
         self.grains = grains
         self.walls = walls
         self.L = float(length)
@@ -121,6 +123,15 @@ class Engine:
         # is chosen once (it changes the cost of a search, never the list)
         self._rsplit = split_radius(grains.col(K.R), self.skin)
         self._unsorted = SORT_EVERY
+        # a two-level list (experimental, one rank): a master list of a wider skin,
+        # searched only when the displacements since its build may have brought in a
+        # pair it lacks, and the working list filtered from it at every build
+        if master_skin is None and os.environ.get("MPIGRAN_MASTER_SKIN"):
+            master_skin = float(os.environ["MPIGRAN_MASTER_SKIN"])
+        self.master_skin = master_skin if (master_skin and domain is None) else None
+        self.mpa = None
+        self.mk = empty
+        self.master_builds = 0
         if history is None:
             history = (np.zeros(0, np.int64), np.zeros(0))
         self.rebuild(history, from_refs=from_refs)
@@ -173,12 +184,25 @@ class Engine:
         g, w = self.grains, self.walls
         carry = None
         will_sort = self._unsorted + 1 >= SORT_EVERY
+        # a working build (two-level list): the master list still holds every pair the
+        # working list can need (the pair displacement bound since the master's build
+        # within the skins' difference)
+        working = False
+        if (self.master_skin is not None and not from_refs and self.mpa is not None
+                and self._mref.shape[0] == g.n_own):
+            ext = displacement_extremes(g.G, g.C, self._mref, g.n_own, self.L)
+            sd = self.master_skin - self.skin
+            working = (4.0 * ext[4] <= sd * sd
+                       or (ext[0] + ext[1]) ** 2 + (ext[2] + ext[3]) ** 2 <= sd * sd)
+        if working:
+            will_sort = False
         if history is None:
             if self.frictional:
                 # the old lists' histories are carried into the new ones by rows, both
                 # lists in the global order (no hash table): the rows they were built on
                 carry = (self.pa, self.pb, self.runs, self.S, self.wi, self.wk, self.WS,
                          g.ids[:g.n_tot].copy(), g.n_own)
+                omk = self.mk
             else:
                 history = _NO_HISTORY
         if not from_refs:
@@ -208,7 +232,8 @@ class Engine:
                 self.domain.rebalance(self.step)
             history, kept = self.domain.migrate(self, history)
         self.ensure_force_capacity()
-        self._unsorted += 1
+        if not working:
+            self._unsorted += 1
         if will_sort:
             # F and A travel with their grains: A holds their energy audit, and their
             # forces matter when a rebuild is asked for between two advances
@@ -223,14 +248,30 @@ class Engine:
             self.domain.borders(self)
         self.ensure_force_capacity()
         xo, width, periodic = self._strip_geometry()
-        self.pa, self.pb, self.runs = find_pairs(g.G, g.C, g.ids, g.n_own, g.n_tot,
-                                                 self.prm, self.skin, xo, width, periodic,
-                                                 self._rsplit)
+        if self.master_skin is None:
+            self.pa, self.pb, self.runs = find_pairs(g.G, g.C, g.ids, g.n_own, g.n_tot,
+                                                     self.prm, self.skin, xo, width,
+                                                     periodic, self._rsplit)
+        else:
+            if not working:
+                self.mpa, self.mpb, self.mruns = find_pairs(
+                    g.G, g.C, g.ids, g.n_own, g.n_tot, self.prm, self.master_skin, xo,
+                    width, periodic, self._rsplit)
+                self._mref = g.C[:g.n_own][:, [K.XREF, K.YREF]].copy()
+                self.master_builds += 1
+            self.pa, self.pb, self.runs, self.mk = filter_pairs(
+                g.G, g.C, self.mpa, self.mpb, *self.mruns, self.skin, self.L, from_refs)
         self.wi, self.wk = find_wall_pairs(g.G, g.C, g.n_own, w.gx, w.start, w.ids, w.state,
                                            self.L, w.radius, self.skin, self.rmax)
         self.S = np.zeros(self.pa.size)
         self.WS = np.zeros(self.wi.size)
-        if carry is not None:
+        if carry is not None and working:
+            # the old and the new working lists are subsequences of one master list
+            lost = carry_by_master(omk, carry[3], self.mk, self.S)
+            same = np.zeros(0, np.int64)
+            lost += carry_wall_history(same, same, g.n_own, carry[4], carry[5], carry[6],
+                                       self.wi, self.wk, self.WS)
+        elif carry is not None:
             lost = self._carry(carry, kept, history)
         else:
             lost = self._look_up(history)

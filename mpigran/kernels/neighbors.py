@@ -17,7 +17,7 @@ from numba import njit
 
 from .contact import seam
 
-from .layout import X, R, XREF, YREF, WYREF, WOFFREF, P_L, P_Y0
+from .layout import X, Y, R, XREF, YREF, WYREF, WOFFREF, P_L, P_Y0
 
 KEY_SHIFT = np.int64(1) << np.int64(31)
 
@@ -1024,3 +1024,85 @@ def unpack_rows(A, start, ncol, buf):
     for k in range(buf.shape[0]):
         for c in range(ncol):
             A[start + k, c] = buf[k, c]
+
+
+@njit(cache=True)
+def filter_pairs(G, C, mpa, mpb, mstart, mend, skin, L, refs):
+    """The working list of a two-level list: the pairs of the master list (mpa, mpb,
+    each grain's run [mstart[i], mend[i])) whose reference positions are closer than
+    R_i + R_j + ``skin``, in the master's order. ``refs``: read the reference positions
+    from C; else from G's positions (a build from the current positions, where they are
+    equal: one row a grain read instead of two). Returns (pa, pb, (rstart, rend), mk):
+    mk[k] is working pair k's index in the master list."""
+    npm = mpa.size
+    pos = np.empty(npm + 1, np.int64)
+    pa = np.empty(npm, np.int64)
+    pb = np.empty(npm, np.int64)
+    mk = np.empty(npm, np.int64)
+    m = 0
+    for k in range(npm):
+        a = np.uint64(mpa[k])
+        b = np.uint64(mpb[k])
+        if refs:
+            dx = seam(C[a, XREF] - C[b, XREF], L)
+            dy = C[a, YREF] - C[b, YREF]
+        else:
+            dx = seam(G[a, X] - G[b, X], L)
+            dy = G[a, Y] - G[b, Y]
+        rc = G[a, R] + G[b, R] + skin
+        pos[k] = m
+        pa[m] = mpa[k]
+        pb[m] = mpb[k]
+        mk[m] = k
+        m += dx * dx + dy * dy < rc * rc
+    pos[npm] = m
+    rstart = np.empty(mstart.size, np.int64)
+    rend = np.empty(mend.size, np.int64)
+    for i in range(mstart.size):
+        rstart[i] = pos[mstart[i]]
+        rend[i] = pos[mend[i]]
+    return pa[:m].copy(), pb[:m].copy(), (rstart, rend), mk[:m].copy()
+
+
+@njit(cache=True)
+def carry_by_master(omk, oS, mk, S):
+    """S[k] = the old working list's value for the same master pair (both lists are
+    subsequences of one master list, in its order: a merge), 0 if it had none. Returns
+    the number of nonzero old values whose pair is no longer listed."""
+    e = 0
+    lost = 0
+    for k in range(mk.size):
+        while e < omk.size and omk[e] < mk[k]:
+            if oS[e] != 0.0:
+                lost += 1
+            e += 1
+        if e < omk.size and omk[e] == mk[k]:
+            S[k] = oS[e]
+            e += 1
+        else:
+            S[k] = 0.0
+    while e < omk.size:
+        if oS[e] != 0.0:
+            lost += 1
+        e += 1
+    return lost
+
+
+@njit(cache=True)
+def displacement_extremes(G, C, MREF, n, L):
+    """The extremes (``integrate.N_EXT`` order: largest x, -x, y, -y, squared length)
+    of grains [0, n)'s displacements from ``MREF`` (the master list's build positions)."""
+    ext = np.zeros(5)
+    for i in range(n):
+        dx = G[i, X] - MREF[i, 0]
+        if dx > 0.5 * L:
+            dx -= L
+        elif dx < -0.5 * L:
+            dx += L
+        dy = G[i, 1] - MREF[i, 1]
+        ext[0] = max(ext[0], dx)
+        ext[1] = max(ext[1], -dx)
+        ext[2] = max(ext[2], dy)
+        ext[3] = max(ext[3], -dy)
+        ext[4] = max(ext[4], dx * dx + dy * dy)
+    return ext
