@@ -52,6 +52,15 @@ class World:
     def max(self, x):
         return x if self.size == 1 else self.comm.allreduce(x, op=MPI.MAX)
 
+    def max_array(self, a):
+        """Elementwise maximum over the ranks (exact)."""
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        if self.size == 1:
+            return a
+        out = np.empty_like(a)
+        self.comm.Allreduce(a, out, op=MPI.MAX)
+        return out
+
     def any(self, flag):
         return bool(flag) if self.size == 1 else self.comm.allreduce(bool(flag), op=MPI.LOR)
 
@@ -144,6 +153,10 @@ class StripDomain:
         self.P = world.size
         self.rank = world.rank
         self.L = float(length)
+        # a two-level list (experimental, ``MPIGRAN_MASTER_SKIN``): halos and ghosts for
+        # the master list's skin
+        if os.environ.get("MPIGRAN_MASTER_SKIN"):
+            skin = max(skin, float(os.environ["MPIGRAN_MASTER_SKIN"]))
         self.halo = 2.0 * rmax + skin
         self.rmax = float(rmax)
         self.skin = float(skin)
@@ -541,6 +554,13 @@ class StripDomain:
         for k in range(nsteps):
             t1 = clock()
             if need:
+                if e.master_skin is not None:
+                    # a working build filters the master list at the ghosts' positions
+                    # of this step: refresh them first (a master build sends them anew)
+                    if not self.shm:
+                        self.forward(e)
+                    else:
+                        self.shm_unpack(e, e.step % 2)
                 e.rebuild(moved2=moved2)
                 t2 = clock()
                 tm["rebuild"] += t2 - t1

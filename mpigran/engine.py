@@ -128,7 +128,7 @@ class Engine:
         # pair it lacks, and the working list filtered from it at every build
         if master_skin is None and os.environ.get("MPIGRAN_MASTER_SKIN"):
             master_skin = float(os.environ["MPIGRAN_MASTER_SKIN"])
-        self.master_skin = master_skin if (master_skin and domain is None) else None
+        self.master_skin = master_skin if master_skin else None
         self.mpa = None
         self.mk = empty
         self.master_builds = 0
@@ -191,6 +191,8 @@ class Engine:
         if (self.master_skin is not None and not from_refs and self.mpa is not None
                 and self._mref.shape[0] == g.n_own):
             ext = displacement_extremes(g.G, g.C, self._mref, g.n_own, self.L)
+            if self.domain is not None:
+                ext = self.domain.world.max_array(ext)
             sd = self.master_skin - self.skin
             working = (4.0 * ext[4] <= sd * sd
                        or (ext[0] + ext[1]) ** 2 + (ext[2] + ext[3]) ** 2 <= sd * sd)
@@ -227,7 +229,8 @@ class Engine:
             w.state[:, K.WYREF] = w.state[:, K.WY]
             w.state[:, K.WOFFREF] = w.state[:, K.WOFF]
         kept = None
-        if self.domain is not None:
+        self.last_build_working = working
+        if self.domain is not None and not working:
             if not from_refs:
                 self.domain.rebalance(self.step)
             history, kept = self.domain.migrate(self, history)
@@ -244,7 +247,7 @@ class Engine:
                 inv = np.empty(perm.size, np.int64)
                 inv[perm] = np.arange(perm.size)
                 kept = inv if kept is None else np.where(kept >= 0, inv[kept], -1)
-        if self.domain is not None:
+        if self.domain is not None and not working:
             self.domain.borders(self)
         self.ensure_force_capacity()
         xo, width, periodic = self._strip_geometry()
