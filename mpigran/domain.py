@@ -480,6 +480,16 @@ class StripDomain:
             self._slot, self._dup_rows, self._dup_at = ghost_slots(n, lists[0], lists[1],
                                                                    self._win_cap)
 
+    def ghost_refs(self, e):
+        """Send the ghosts' reference positions anew (a restart of a two-level list,
+        whose ghosts were chosen at their master references)."""
+        g = e.grains
+        out = {r: g.C[self.send_idx[r]][:, [K.XREF, K.YREF]] for r in self.neighbours}
+        for r, refs in zip(self.neighbours, self._exchange(out)):
+            sl = self.recv_slices[r]
+            g.C[sl, K.XREF] = refs[:, 0]
+            g.C[sl, K.YREF] = refs[:, 1]
+
     def _exchange(self, out):
         """Send one object to each neighbour and receive one from each (pickled: only at
         neighbour-list builds)."""

@@ -84,7 +84,8 @@ class Engine:
 
     def __init__(self, grains, walls, length, kn, ks, gamma, mu, dt, skin,
                  clamp_attraction=False, history=None, domain=None, rmax=None,
-                 y_origin=0.0, from_refs=False, prime=True, audit=True, master_skin=None):
+                 y_origin=0.0, from_refs=False, prime=True, audit=True, master_skin=None,
+                 master_refs=None):
         self.grains = grains
         self.walls = walls
         self.L = float(length)
@@ -131,6 +132,9 @@ class Engine:
         self.master_skin = master_skin if master_skin else None
         self.mpa = None
         self.mk = empty
+        # a restart's master references (the owned rows' positions at the master build
+        # of the interrupted run), used once by the build below
+        self._restart_mref = master_refs if self.master_skin is not None else None
         self.master_builds = 0
         if history is None:
             history = (np.zeros(0, np.int64), np.zeros(0))
@@ -167,7 +171,13 @@ class Engine:
                 "pa": self.pa.copy(), "pb": self.pb.copy(), "S": self.S.copy(),
                 "wi": self.wi.copy(), "wk": self.wk.copy(), "WS": self.WS.copy(),
                 "walls": self.walls.state.copy(), "step": self.step,
-                "rebuilds": self.rebuilds}
+                "rebuilds": self.rebuilds, "MR": self.master_refs()}
+
+    def master_refs(self):
+        """A copy of the owned rows' master references (two-level list), or None."""
+        if self.master_skin is None or self.mpa is None:
+            return None
+        return self._mref.copy()
 
     def _strip_geometry(self):
         if self.domain is None:
@@ -188,8 +198,8 @@ class Engine:
         # working list can need (the pair displacement bound since the master's build
         # within the skins' difference)
         working = False
-        if (self.master_skin is not None and not from_refs and self.mpa is not None
-                and self._mref.shape[0] == g.n_own):
+        if self.master_skin is not None and not from_refs and self.mpa is not None:
+            assert self._mref.shape[0] == g.n_own     # no row moves between master builds
             ext = displacement_extremes(g.G, g.C, self._mref, g.n_own, self.L)
             if self.domain is not None:
                 ext = self.domain.world.max_array(ext)
@@ -230,10 +240,25 @@ class Engine:
             w.state[:, K.WOFFREF] = w.state[:, K.WOFF]
         kept = None
         self.last_build_working = working
+        # a restart of a two-level list: the master list is rebuilt from the master
+        # references (ghosts, order and pairs as at the interrupted run's master build),
+        # the working references put back afterwards
+        wref = None
+        if from_refs and self._restart_mref is not None:
+            n = g.n_own
+            wref = g.C[:n][:, [K.XREF, K.YREF]].copy()
+            g.C[:n, K.XREF] = self._restart_mref[:, 0]
+            g.C[:n, K.YREF] = self._restart_mref[:, 1]
+            self._restart_mref = None
+            moved_before = self.domain.migrated if self.domain is not None else 0
         if self.domain is not None and not working:
             if not from_refs:
                 self.domain.rebalance(self.step)
             history, kept = self.domain.migrate(self, history)
+            if wref is not None and (self.domain.migrated != moved_before
+                                     or g.n_own != wref.shape[0]):
+                raise SimulationError("restart: a grain left the strip of its master "
+                                      "reference position")
         self.ensure_force_capacity()
         if not working:
             self._unsorted += 1
@@ -243,6 +268,8 @@ class Engine:
             perm = owned_order(g.C, g.ids, g.n_own, self.prm)
             g.permute_owned(perm, self.F, self.A)
             self._unsorted = 0
+            if wref is not None:
+                wref = wref[perm]
             if carry is not None:
                 inv = np.empty(perm.size, np.int64)
                 inv[perm] = np.arange(perm.size)
@@ -262,6 +289,12 @@ class Engine:
                     width, periodic, self._rsplit)
                 self._mref = g.C[:g.n_own][:, [K.XREF, K.YREF]].copy()
                 self.master_builds += 1
+            if wref is not None:
+                n = g.n_own
+                g.C[:n, K.XREF] = wref[:, 0]
+                g.C[:n, K.YREF] = wref[:, 1]
+                if self.domain is not None:
+                    self.domain.ghost_refs(self)
             self.pa, self.pb, self.runs, self.mk = filter_pairs(
                 g.G, g.C, self.mpa, self.mpb, *self.mruns, self.skin, self.L, from_refs)
         self.wi, self.wk = find_wall_pairs(g.G, g.C, g.n_own, w.gx, w.start, w.ids, w.state,

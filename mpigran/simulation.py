@@ -135,13 +135,14 @@ class Simulation:
                        stages[min(index, len(stages) - 1)].type)
 
     def _make_engine(self, grains, walls, length, rmax, y0, dt, history=None,
-                     from_refs=False, prime=True, stage_index=0, dom=None):
+                     from_refs=False, prime=True, stage_index=0, dom=None, master_refs=None):
         c = self.scene.contact
         grains, dom = self._domain(grains, length, rmax, self.scene.run.skin, dom)
         return Engine(grains, walls, length, c.kn, c.ks, c.gamma, c.mu, dt,
                       self.scene.run.skin, c.clamp_attraction, history=history,
                       domain=dom, rmax=rmax, y_origin=y0, from_refs=from_refs,
-                      prime=prime, audit=self._stage_audited(stage_index))
+                      prime=prime, audit=self._stage_audited(stage_index),
+                      master_refs=master_refs)
 
     def _check_out_dir(self):
         """Before any work: the output directory must be creatable and writable, with
@@ -239,12 +240,17 @@ class Simulation:
         if self.world.size > 1:
             dom = StripDomain(self.world, float(attrs["length"]), float(attrs["rmax"]),
                               self.scene.run.skin)
-            owned = lambda ids, C: dom.owner(C[:, K.XREF]) == dom.rank  # noqa: E731
+            # by the master references where the checkpoint has them (two-level list:
+            # the strips of its master build, where no grain needs to move)
+            owned = lambda ids, C: dom.owner(  # noqa: E731
+                C[:, K.NC] if C.shape[1] > K.NC else C[:, K.XREF]) == dom.rank
         arrays, attrs = read_checkpoint(path, owned)
         g = arrays["grains"]
         n = g["ids"].size
         from .state import Grains
-        grains = Grains(g["G"].copy(), g["C"].copy(), g["ids"].copy(), n)
+        C = g["C"]
+        master_refs = C[:, K.NC:K.NC + 2].copy() if C.shape[1] > K.NC else None
+        grains = Grains(g["G"].copy(), C[:, :K.NC].copy(), g["ids"].copy(), n)
         wa = arrays["walls"]
         walls = Walls(wa["gx"].copy(), wa["side"].copy(), wa["ids"].copy(), wa["start"].copy(),
                       wa["state"].copy(), float(attrs["wall_radius"]))
@@ -262,7 +268,7 @@ class Simulation:
                                         float(attrs["dt"]), history=history,
                                         from_refs=True, prime=False,
                                         stage_index=int(attrs["stage_index"]),
-                                        dom=dom)
+                                        dom=dom, master_refs=master_refs)
         e = self.engine
         # forces of the checkpointed (synchronised) state, placed by id
         pos = np.searchsorted(g["ids"], e.grains.ids[:e.grains.n_own])
@@ -426,7 +432,7 @@ class Simulation:
         ci, cj, _, _ = contact_forces(self.engine)
         self._prev_contacts = (self.engine.step, ci.copy(), cj.copy())
 
-    def _rows(self, saved=None, contacts=False):
+    def _rows(self, saved=None, contacts=False, master=False):
         """This rank's slice of the global id order (``rows.redistribute``) of the owned
         grains, their history copies and, with ``contacts``, the contacts: of the
         current state, or of one kept by ``Engine.saved_state``."""
@@ -436,11 +442,16 @@ class Simulation:
             n = g.n_own
             ids, G, C, F = g.ids[:n], g.G[:n], g.C[:n], e.force_rows(slice(0, n))
             hi, hj, hs = e.history_rows()
+            mr = e.master_refs() if master else None
         else:
             n = saved["n_own"]
             ids, G, C, F = saved["ids"][:n], saved["G"], saved["C"], saved["F"]
+            mr = saved.get("MR") if master else None
             hi, hj, hs = history_rows(saved["ids"], n, saved["pa"], saved["pb"], saved["S"],
                                       saved["wi"], saved["wk"], saved["WS"], e.walls.ids)
+        if mr is not None:
+            # a checkpoint of a two-level list: the master references after C's columns
+            C = np.concatenate([C, mr], axis=1)
         sets = {"grains": ({"ids": ids, "G": G, "C": C, "F": F}, ("ids",)),
                 "hist": ({"i": hi, "j": hj, "s": hs}, ("i", "j"))}
         if contacts:
@@ -496,7 +507,7 @@ class Simulation:
         """checkpoint.h5 of the current state, or of the last good one (``good``: what
         ``_keep_good`` kept at the last output that passed the checks)."""
         saved, meta = good if good is not None else (None, None)
-        sl = self._rows(saved)
+        sl = self._rows(saved, master=True)
         gr, h = sl["grains"], sl["hist"]
         fields = {f"grains/{k}": gr[k] for k in ("ids", "G", "C", "F")}
         fields.update({f"history/{k}": h[k] for k in "ijs"})
