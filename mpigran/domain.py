@@ -17,7 +17,8 @@ from .kernels import layout as K
 from .kernels.integrate import (open_step, close_step, walls_open, walls_close,
                                 rebuild_needed, N_EXT)
 from .kernels.loop import local_forces
-from .kernels.neighbors import (id_set, keys_touching, pack_rows, pack_rows_at,
+from .kernels.neighbors import (master_skin_for, id_set, keys_touching, pack_rows,
+                                pack_rows_at,
                                 ghost_slots, unpack_rows,
                                 leaving_histories, kept_rows, fill_holes, strip_owners,
                                 edge_ghosts)
@@ -155,8 +156,7 @@ class StripDomain:
         self.L = float(length)
         # a two-level list (experimental, ``MPIGRAN_MASTER_SKIN``): halos and ghosts for
         # the master list's skin
-        if os.environ.get("MPIGRAN_MASTER_SKIN"):
-            skin = max(skin, float(os.environ["MPIGRAN_MASTER_SKIN"]))
+        skin = master_skin_for(skin) or skin
         self.halo = 2.0 * rmax + skin
         self.rmax = float(rmax)
         self.skin = float(skin)

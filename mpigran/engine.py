@@ -22,7 +22,7 @@ from .kernels.neighbors import (find_pairs, split_radius, find_wall_pairs, owned
                                 carry_pair_history, carry_wall_history,
                                 history_table, lookup_history, max_jump2, id_set,
                                 lost_histories, row_maps, lookup_new_rows, filter_pairs,
-                                carry_by_master, displacement_extremes)
+                                carry_by_master, displacement_extremes, master_skin_for)
 
 
 def history_rows(ids, n, pa, pb, S, wi, wk, WS, wall_ids):
@@ -127,9 +127,9 @@ class Engine:
         # a two-level list (experimental, one rank): a master list of a wider skin,
         # searched only when the displacements since its build may have brought in a
         # pair it lacks, and the working list filtered from it at every build
-        if master_skin is None and os.environ.get("MPIGRAN_MASTER_SKIN"):
-            master_skin = float(os.environ["MPIGRAN_MASTER_SKIN"])
-        self.master_skin = master_skin if master_skin else None
+        if master_skin is None:
+            master_skin = master_skin_for(self.skin)
+        self.master_skin = master_skin if master_skin and master_skin > self.skin else None
         self.mpa = None
         self.mk = empty
         # a restart's master references (the owned rows' positions at the master build

@@ -12,6 +12,8 @@ pair forces in list order therefore adds each grain's contributions in the same
 sequence on any number of ranks. Because the list is a function of the reference
 positions only, a restart rebuilds exactly the list the interrupted run was using.
 """
+import os
+
 import numpy as np
 from numba import njit
 
@@ -20,6 +22,24 @@ from .contact import seam
 from .layout import X, Y, R, XREF, YREF, WYREF, WOFFREF, P_L, P_Y0
 
 KEY_SHIFT = np.int64(1) << np.int64(31)
+
+# the two-level list: the master list's skin is this many times the working list's
+# (docs/BENCHMARKS.md, session 14: 0.6 at the skin 0.2 of the bench states; 0.5 gave
+# nothing at 10^6 grains, 0.7 the same as 0.6)
+MASTER_SKIN_FACTOR = 3.0
+
+
+def master_skin_for(skin):
+    """The skin of the master list of a two-level neighbour list, or None for a single
+    list. Experimental, off unless the environment's ``MPIGRAN_MASTER_SKIN`` gives a
+    skin above ``skin`` ("auto": ``MASTER_SKIN_FACTOR`` x ``skin``). Before it can be the
+    default: the tests that define ownership and ghosts by the working references, and
+    the rank counts a small box allows (its halo grows by the skins' difference)."""
+    v = os.environ.get("MPIGRAN_MASTER_SKIN", "").strip()
+    if not v:
+        return None
+    m = MASTER_SKIN_FACTOR * skin if v == "auto" else float(v)
+    return m if m > skin else None
 
 
 @njit(cache=True)
