@@ -17,7 +17,8 @@ from .kernels import layout as K
 from .kernels.integrate import (open_step, close_step, walls_open, walls_close,
                                 rebuild_needed, N_EXT)
 from .kernels.loop import local_forces
-from .kernels.neighbors import (id_set, keys_touching, pack_rows, pack_rows_at,
+from .kernels.neighbors import (master_skin_for, id_set, keys_touching, pack_rows,
+                                pack_rows_at,
                                 ghost_slots, unpack_rows,
                                 leaving_histories, kept_rows, fill_holes, strip_owners,
                                 edge_ghosts)
@@ -51,6 +52,15 @@ class World:
 
     def max(self, x):
         return x if self.size == 1 else self.comm.allreduce(x, op=MPI.MAX)
+
+    def max_array(self, a):
+        """Elementwise maximum over the ranks (exact)."""
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        if self.size == 1:
+            return a
+        out = np.empty_like(a)
+        self.comm.Allreduce(a, out, op=MPI.MAX)
+        return out
 
     def any(self, flag):
         return bool(flag) if self.size == 1 else self.comm.allreduce(bool(flag), op=MPI.LOR)
@@ -144,6 +154,9 @@ class StripDomain:
         self.P = world.size
         self.rank = world.rank
         self.L = float(length)
+        # a two-level list (experimental, ``MPIGRAN_MASTER_SKIN``): halos and ghosts for
+        # the master list's skin
+        skin = master_skin_for(skin) or skin
         self.halo = 2.0 * rmax + skin
         self.rmax = float(rmax)
         self.skin = float(skin)
@@ -467,6 +480,16 @@ class StripDomain:
             self._slot, self._dup_rows, self._dup_at = ghost_slots(n, lists[0], lists[1],
                                                                    self._win_cap)
 
+    def ghost_refs(self, e):
+        """Send the ghosts' reference positions anew (a restart of a two-level list,
+        whose ghosts were chosen at their master references)."""
+        g = e.grains
+        out = {r: g.C[self.send_idx[r]][:, [K.XREF, K.YREF]] for r in self.neighbours}
+        for r, refs in zip(self.neighbours, self._exchange(out)):
+            sl = self.recv_slices[r]
+            g.C[sl, K.XREF] = refs[:, 0]
+            g.C[sl, K.YREF] = refs[:, 1]
+
     def _exchange(self, out):
         """Send one object to each neighbour and receive one from each (pickled: only at
         neighbour-list builds)."""
@@ -541,6 +564,13 @@ class StripDomain:
         for k in range(nsteps):
             t1 = clock()
             if need:
+                if e.master_skin is not None:
+                    # a working build filters the master list at the ghosts' positions
+                    # of this step: refresh them first (a master build sends them anew)
+                    if not self.shm:
+                        self.forward(e)
+                    else:
+                        self.shm_unpack(e, e.step % 2)
                 e.rebuild(moved2=moved2)
                 t2 = clock()
                 tm["rebuild"] += t2 - t1
