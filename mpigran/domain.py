@@ -43,11 +43,13 @@ class World:
         return float(exact_sum(np.concatenate(parts)))
 
     def int_sum(self, a):
-        a = np.asarray(a, dtype=np.int64)
+        return self._allreduce(np.asarray(a, dtype=np.int64), MPI.SUM)
+
+    def _allreduce(self, a, op):
         if self.size == 1:
             return a
         out = np.empty_like(a)
-        self.comm.Allreduce(a, out, op=MPI.SUM)
+        self.comm.Allreduce(np.ascontiguousarray(a), out, op=op)
         return out
 
     def max(self, x):
@@ -55,12 +57,7 @@ class World:
 
     def max_array(self, a):
         """Elementwise maximum over the ranks (exact)."""
-        a = np.ascontiguousarray(a, dtype=np.float64)
-        if self.size == 1:
-            return a
-        out = np.empty_like(a)
-        self.comm.Allreduce(a, out, op=MPI.MAX)
-        return out
+        return self._allreduce(np.asarray(a, dtype=np.float64), MPI.MAX)
 
     def any(self, flag):
         return bool(flag) if self.size == 1 else self.comm.allreduce(bool(flag), op=MPI.LOR)
