@@ -8,7 +8,6 @@ wall-force reduction in between (``domain.py``). Either way the arithmetic per g
 per pair is the same, which is what makes trajectories rank-count invariant.
 """
 import math
-import os
 import time
 
 import numpy as np
@@ -124,9 +123,10 @@ class Engine:
         # is chosen once (it changes the cost of a search, never the list)
         self._rsplit = split_radius(grains.col(K.R), self.skin)
         self._unsorted = SORT_EVERY
-        # a two-level list (experimental, one rank): a master list of a wider skin,
-        # searched only when the displacements since its build may have brought in a
-        # pair it lacks, and the working list filtered from it at every build
+        # a two-level list (experimental, ``neighbors.master_skin_for``): a master list
+        # of a wider skin, searched only when the displacements since its build may have
+        # brought in a pair it lacks, and the working list filtered from it at every
+        # build (ARCHITECTURE.md)
         if master_skin is None:
             master_skin = master_skin_for(self.skin)
         self.master_skin = master_skin if master_skin and master_skin > self.skin else None
@@ -239,7 +239,6 @@ class Engine:
             w.state[:, K.WYREF] = w.state[:, K.WY]
             w.state[:, K.WOFFREF] = w.state[:, K.WOFF]
         kept = None
-        self.last_build_working = working
         # a restart of a two-level list: the master list is rebuilt from the master
         # references (ghosts, order and pairs as at the interrupted run's master build),
         # the working references put back afterwards
