@@ -18,43 +18,11 @@ import argparse
 import time
 
 import numpy as np
-from numba import njit
-
 import mpigran.engine as E
 from mpigran.bench import bench
 from mpigran.kernels import layout as K
-from mpigran.kernels.contact import seam
-from mpigran.kernels.neighbors import find_pairs
+from mpigran.kernels.neighbors import filter_pairs, find_pairs
 from mpigran.scene import load_scene
-
-
-@njit(cache=True)
-def filter_pairs(G, C, mpa, mpb, skin, L, pa, pb, mk, pos):
-    """The master pairs closer than R_i + R_j + skin at the reference positions, in the
-    master's order (mk: their master index; pos[k]: the working pairs before master
-    pair k). Returns their count."""
-    m = 0
-    for k in range(mpa.size):
-        a = np.uint64(mpa[k])
-        b = np.uint64(mpb[k])
-        dx = seam(C[a, K.XREF] - C[b, K.XREF], L)
-        dy = C[a, K.YREF] - C[b, K.YREF]
-        rc = G[a, K.R] + G[b, K.R] + skin
-        pos[k] = m
-        pa[m] = mpa[k]
-        pb[m] = mpb[k]
-        mk[m] = k
-        m += dx * dx + dy * dy < rc * rc
-    pos[mpa.size] = m
-    return m
-
-
-@njit(cache=True)
-def runs_from(pos, rs, re, ws, we):
-    """The working runs of each grain from the master's."""
-    for i in range(rs.size):
-        ws[i] = pos[rs[i]]
-        we[i] = pos[re[i]]
 
 
 def best(f, *a, n=5):
@@ -94,16 +62,11 @@ def main():
           f"{1e9 * best(search, e.skin) / n:.0f} ns a grain")
     for sm in a.skins:
         mpa, mpb, (mrs, mre) = search(sm)
-        pa, pb, mk = np.empty_like(mpa), np.empty_like(mpb), np.empty_like(mpa)
-        pos = np.empty(mpa.size + 1, np.int64)
-        ws, we = np.empty_like(mrs), np.empty_like(mre)
 
         def filt():
-            m = filter_pairs(g.G, g.C, mpa, mpb, e.skin, e.L, pa, pb, mk, pos)
-            runs_from(pos, mrs, mre, ws, we)
-            return m
-        m = filt()
-        same = np.array_equal(pa[:m], pa0) and np.array_equal(pb[:m], pb0)
+            return filter_pairs(g.G, g.C, mpa, mpb, mrs, mre, e.skin, e.L, True)
+        pa, pb, _, _ = filt()
+        same = np.array_equal(pa, pa0) and np.array_equal(pb, pb0)
         print(f"master skin {sm}: {mpa.size / n:.2f} listed pairs a grain, search "
               f"{1e9 * best(search, sm) / n:.0f} ns a grain, working list filtered from it "
               f"{1e9 * best(filt) / n:.0f} ns a grain "
