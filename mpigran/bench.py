@@ -42,7 +42,7 @@ def bench(scene, steps, warmup=50):
     e.rebuild()
     e.advance(1)
     w.barrier()
-    r0 = e.rebuilds
+    r0, m0 = e.rebuilds, e.master_builds
     s0 = e.rebuild_seconds
     if e.domain is not None:
         for k in e.domain.timers:
@@ -60,6 +60,9 @@ def bench(scene, steps, warmup=50):
     out["height"] = e.walls.h
     out["rmax"] = float(e.prm[K.P_CELL] - e.skin) / 2.0
     out["skin"] = e.skin
+    # the two-level list's master skin (None: one list), with how often it was searched
+    out["master_skin"] = e.master_skin
+    out["master_builds"] = e.master_builds - m0
     if e.domain is None:
         # the share of the stepping loop spent rebuilding lists (one rank: timed around
         # each rebuild; several: the slowest rank's split below)

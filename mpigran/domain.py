@@ -17,7 +17,7 @@ from .kernels import layout as K
 from .kernels.integrate import (open_step, close_step, walls_open, walls_close,
                                 rebuild_needed, N_EXT)
 from .kernels.loop import local_forces
-from .kernels.neighbors import (master_skin_for, id_set, keys_touching, pack_rows,
+from .kernels.neighbors import (id_set, keys_touching, pack_rows,
                                 pack_rows_at,
                                 ghost_slots, unpack_rows,
                                 leaving_histories, kept_rows, fill_holes, strip_owners,
@@ -135,6 +135,17 @@ _NFWD = 5
 assert (K.X, K.Y, K.VX, K.VY, K.W) == tuple(range(_NFWD))
 
 
+def _most_strips(length, halo):
+    """The most strips of at least ``halo`` a box ``length`` wide cuts into (as the
+    constructor divides: ``length / P >= halo``, in floating point)."""
+    best = max(1, int(length // halo))
+    while length / (best + 1) >= halo:
+        best += 1
+    while best > 1 and length / best < halo:
+        best -= 1
+    return best
+
+
 class StripDomain:
     """One strip of the periodic box per rank, along x.
 
@@ -146,28 +157,30 @@ class StripDomain:
     migrate at the build with their shear histories.
     """
 
-    def __init__(self, world, length, rmax, skin):
+    def __init__(self, world, length, rmax, skin, master_skin=None):
         self.world = world
         self.P = world.size
         self.rank = world.rank
         self.L = float(length)
-        # a two-level list (experimental, ``MPIGRAN_MASTER_SKIN``): halos and ghosts for
-        # the master list's skin
-        skin = master_skin_for(skin) or skin
+        # a two-level list (``neighbors.master_skin_for``; None: a single list): halos
+        # and ghosts for the master list's skin
+        self.master_skin = master_skin if master_skin and master_skin > skin else None
+        working = skin
+        skin = self.master_skin or skin
         self.halo = 2.0 * rmax + skin
         self.rmax = float(rmax)
         self.skin = float(skin)
         self.width = self.L / self.P
         if self.width < self.halo:
-            best = max(1, int(self.L // self.halo))
-            while self.L / (best + 1) >= self.halo:
-                best += 1
-            while best > 1 and self.L / best < self.halo:
-                best -= 1
+            two = ""
+            if self.master_skin is not None:
+                two = (f" (with the two-level list's master skin {self.master_skin:.4g}; "
+                       f"MPIGRAN_MASTER_SKIN=off: one list, at most "
+                       f"{_most_strips(self.L, 2.0 * rmax + working)} ranks)")
             raise DecompositionError(
                 f"{self.P} ranks: strips of width {self.width:.4g} are narrower than the "
-                f"neighbour cutoff {self.halo:.4g} (2 R_max + skin); at most {best} ranks "
-                "fit this box")
+                f"neighbour cutoff {self.halo:.4g} (2 R_max + skin); at most "
+                f"{_most_strips(self.L, self.halo)} ranks fit this box{two}")
         # the strip edges: rank r owns [edges[r], edges[r + 1]); equal at the start,
         # moved at rebuilds so that the ranks' work is equal (``rebalance``)
         self.edges = np.array([r * self.width for r in range(self.P)] + [self.L])

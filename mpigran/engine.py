@@ -123,12 +123,15 @@ class Engine:
         # is chosen once (it changes the cost of a search, never the list)
         self._rsplit = split_radius(grains.col(K.R), self.skin)
         self._unsorted = SORT_EVERY
-        # a two-level list (experimental, ``neighbors.master_skin_for``): a master list
-        # of a wider skin, searched only when the displacements since its build may have
-        # brought in a pair it lacks, and the working list filtered from it at every
-        # build (ARCHITECTURE.md)
-        if master_skin is None:
-            master_skin = master_skin_for(self.skin)
+        # a two-level list (``neighbors.master_skin_for``): a master list of a wider
+        # skin, searched only when the displacements since its build may have brought in
+        # a pair it lacks, and the working list filtered from it at every build
+        # (ARCHITECTURE.md). On several ranks the domain's (its halos are sized for it);
+        # on one, ``master_skin`` None asks the rule, 0 is a single list.
+        if domain is not None:
+            master_skin = domain.master_skin
+        elif master_skin is None:
+            master_skin = master_skin_for(self.skin, grains.n_own, self.L, rmax)
         self.master_skin = master_skin if master_skin and master_skin > self.skin else None
         self.mpa = None
         self.mk = empty

@@ -17,6 +17,7 @@ import numpy as np
 from . import __version__
 from .domain import world as _world, StripDomain
 from .engine import Engine, SimulationError, collision_time, history_rows
+from .kernels.neighbors import master_skin_for
 from .io import InputError, RunFile, write_checkpoint, read_checkpoint, read_checkpoint_attrs
 from .io.live import SERIES, LiveSeries, duration, write_status
 from .rows import redistribute, stream
@@ -102,6 +103,7 @@ class Simulation:
         self._hb = (time.monotonic(), 0)       # (time, step) of the last heartbeat
         self._hb_interval = self.HEARTBEAT
         self._rate = float("nan")
+        self.master_skin = None                # the two-level list's (``_fresh``)
         if restart is None:
             self._fresh()
         else:
@@ -124,7 +126,7 @@ class Simulation:
             return grains, None
         if dom is not None:
             return grains, dom
-        dom = StripDomain(self.world, length, rmax, skin)
+        dom = StripDomain(self.world, length, rmax, skin, self.master_skin)
         return dom.select_owned(grains), dom
 
     def _stage_audited(self, index):
@@ -142,7 +144,7 @@ class Simulation:
                       self.scene.run.skin, c.clamp_attraction, history=history,
                       domain=dom, rmax=rmax, y_origin=y0, from_refs=from_refs,
                       prime=prime, audit=self._stage_audited(stage_index),
-                      master_refs=master_refs)
+                      master_skin=self.master_skin or 0.0, master_refs=master_refs)
 
     def _check_out_dir(self):
         """Before any work: the output directory must be creatable and writable, with
@@ -175,6 +177,13 @@ class Simulation:
         self.length = sysm.length
         self.rmax = sysm.rmax
         self.y0 = sysm.y_origin
+        # one or two neighbour lists: decided by the system alone (its size), before the
+        # decomposition, so that every rank count runs the same lists
+        try:
+            self.master_skin = master_skin_for(self.scene.run.skin, sysm.grains.n_own,
+                                               sysm.length, sysm.rmax)
+        except ValueError as e:
+            raise InputError("the environment's MPIGRAN_MASTER_SKIN", e) from None
         self.engine = self._make_engine(sysm.grains, sysm.walls, sysm.length, sysm.rmax,
                                         sysm.y_origin, sysm.dt)
         if not self.scene.init.soft_start:
@@ -236,10 +245,12 @@ class Simulation:
                                  check_files=False)
         # on several ranks each reads only the grains of its strip and their histories:
         # a restart never holds the whole system on one rank
+        # the lists of the interrupted run (a checkpoint without the key: one list)
+        self.master_skin = float(attrs.get("master_skin", 0.0)) or None
         dom = owned = None
         if self.world.size > 1:
             dom = StripDomain(self.world, float(attrs["length"]), float(attrs["rmax"]),
-                              self.scene.run.skin)
+                              self.scene.run.skin, self.master_skin)
             # by the master references where the checkpoint has them (two-level list:
             # the strips of its master build, where no grain needs to move)
             owned = lambda ids, C: dom.owner(  # noqa: E731
@@ -540,6 +551,8 @@ class Simulation:
                  "audit_origin": json.dumps(list(self.audit_origin)),
                  "stage_rows": meta["stage_rows"], "rows": meta["rows"],
                  "ranks": self.world.size,
+                 # the two-level list's master skin (0: one list), for a bitwise restart
+                 "master_skin": float(e.master_skin or 0.0),
                  # the run's wall time so far over every attempt (the ledger's wall_s)
                  "wall_s": self._wall_before + time.time() - self._t_wall0}
         path = os.path.join(self.out_dir, "checkpoint.h5")

@@ -27,18 +27,34 @@ KEY_SHIFT = np.int64(1) << np.int64(31)
 # (docs/BENCHMARKS.md, session 14: 0.6 at the skin 0.2 of the bench states; 0.5 gave
 # nothing at 10^6 grains, 0.7 the same as 0.6)
 MASTER_SKIN_FACTOR = 3.0
+# ... and it is the default for systems of at least this many grains (session 15: at 576
+# grains a master search costs more than the working builds it saves, 10^4 is even, 10^5
+# and 10^6 gain) in boxes at least this many master cutoffs wide (a strip's halo grows by
+# the skins' difference: such a box still allows as many ranks as this)
+MASTER_MIN_GRAINS = 20000
+MASTER_MIN_CUTOFFS = 16
 
 
-def master_skin_for(skin):
-    """The skin of the master list of a two-level neighbour list, or None for a single
-    list. Experimental, off unless the environment's ``MPIGRAN_MASTER_SKIN`` gives a
-    skin above ``skin`` ("auto": ``MASTER_SKIN_FACTOR`` x ``skin``). Before it can be the
-    default: the tests that define ownership and ghosts by the working references, and
-    the rank counts a small box allows (its halo grows by the skins' difference)."""
-    v = os.environ.get("MPIGRAN_MASTER_SKIN", "").strip()
-    if not v:
+def master_skin_for(skin, n_grains, length, rmax):
+    """The skin of the master list of a two-level neighbour list for a system of
+    ``n_grains`` grains of largest radius ``rmax`` in a box ``length`` wide, or None for
+    a single list. A property of the system alone, never of the rank count (it decides
+    the pair order, hence every bit). The environment's ``MPIGRAN_MASTER_SKIN`` decides:
+    "auto" (or unset) for the rule above, "on" for ``MASTER_SKIN_FACTOR`` x ``skin``
+    whatever the size, "off", or a skin. Raises ValueError for anything else."""
+    v = os.environ.get("MPIGRAN_MASTER_SKIN", "").strip().lower() or "auto"
+    m = MASTER_SKIN_FACTOR * skin
+    if v == "auto":
+        big = n_grains >= MASTER_MIN_GRAINS and length >= MASTER_MIN_CUTOFFS * (2.0 * rmax + m)
+        return m if big else None
+    if v == "off":
         return None
-    m = MASTER_SKIN_FACTOR * skin if v == "auto" else float(v)
+    if v != "on":
+        try:
+            m = float(v)
+        except ValueError:
+            raise ValueError(f"expected auto, on, off or a master skin (a number), not "
+                             f"{v!r}") from None
     return m if m > skin else None
 
 
