@@ -23,6 +23,7 @@ def bench(scene, steps, warmup=50):
     from .system import build_system
     sysm = build_system(scene)
     sim.length, sim.rmax, sim.y0 = sysm.length, sysm.rmax, sysm.y_origin
+    sim.master_skin = sim._master_skin_of(sysm)
     sim.engine = sim._make_engine(sysm.grains, sysm.walls, sysm.length, sysm.rmax,
                                   sysm.y_origin, sysm.dt)
     sim.run_file = None

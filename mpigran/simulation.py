@@ -171,19 +171,23 @@ class Simulation:
         if msg:
             raise InputError(self.out_dir, f"cannot write the run there: {msg}")
 
+    def _master_skin_of(self, sysm):
+        """One or two neighbour lists for a fresh system (``neighbors.master_skin_for``):
+        decided by the system alone, before the decomposition, so that every rank count
+        runs the same lists."""
+        try:
+            return master_skin_for(self.scene.run.skin, sysm.grains.n_own, sysm.length,
+                                   sysm.rmax)
+        except ValueError as e:
+            raise InputError("the environment's MPIGRAN_MASTER_SKIN", e) from None
+
     def _fresh(self):
         self._check_out_dir()
         sysm = build_system(self.scene)
         self.length = sysm.length
         self.rmax = sysm.rmax
         self.y0 = sysm.y_origin
-        # one or two neighbour lists: decided by the system alone (its size), before the
-        # decomposition, so that every rank count runs the same lists
-        try:
-            self.master_skin = master_skin_for(self.scene.run.skin, sysm.grains.n_own,
-                                               sysm.length, sysm.rmax)
-        except ValueError as e:
-            raise InputError("the environment's MPIGRAN_MASTER_SKIN", e) from None
+        self.master_skin = self._master_skin_of(sysm)
         self.engine = self._make_engine(sysm.grains, sysm.walls, sysm.length, sysm.rmax,
                                         sysm.y_origin, sysm.dt)
         if not self.scene.init.soft_start:
