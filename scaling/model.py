@@ -2,8 +2,10 @@
 
 Per step, on each of P strips of a box of length L (grains per unit area rho; halo =
 cutoff + skin = 2 r_max + 2 skin, the band along each edge whose grains have partners
-across it, c = 2 halo L rho of them per rank; ghosts g = 2 (r_mean + r_max + skin) L rho
-per rank, the grains that can be listed with one across an edge, ``domain.borders``):
+across it, c = 2 halo L rho of them per rank; ghosts g = 2 (r_mean + r_max + s) L rho
+per rank, the grains that can be listed with one across an edge, ``domain.borders``,
+where s is the skin of the list the ghosts serve: the master list's for a system that
+runs two lists, ``neighbors.master_skin_for``, as every system projected below does):
 
     T(P) = t_g (N/P + c/4) (1 + a) (1 + b) + t_h g + t_s + 2 t_r (log2 P - 1)
 
@@ -38,6 +40,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import md_table, write  # noqa: E402
+from mpigran.kernels.neighbors import MASTER_MIN_GRAINS, MASTER_SKIN_FACTOR  # noqa: E402
 
 T_R = 10.0            # µs per allreduce stage on a cluster (assumed)
 SIZES = (10 ** 6, 10 ** 7, 10 ** 8)
@@ -99,6 +102,15 @@ def fit(results, large, small):
             "skin": one["skin"], "bench_rmax": one["rmax"]}
 
 
+def ghost_skin(n, skin, master=None):
+    """The skin ghosts are chosen for: a measured run's master skin (None: one list), or
+    for a projected square box of n grains the rule's (two lists from
+    ``MASTER_MIN_GRAINS``; such boxes are wide enough)."""
+    if master is not None:
+        return master or skin
+    return MASTER_SKIN_FACTOR * skin if n >= MASTER_MIN_GRAINS else skin
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("strong_json", help="output of scaling/strong.py --json")
@@ -125,8 +137,9 @@ def main():
             continue
         hw = halo(r["rmax"], r["skin"])
         n = r["grains"]
+        gw = ghost_reach(r["rmax"], r.get("master_skin") or r["skin"])
         model = efficiency(r["ranks"], n, r["length"], n / (r["length"] * r["height"]), hw,
-                           {**prm, "t_g": 1e6 / base[key]})
+                           {**prm, "t_g": 1e6 / base[key]}, gw)
         meas = r["particle_steps_per_s"] / (r["ranks"] * base[key])
         rows.append([r["state"], n, r["ranks"], f"{meas:.2f}", f"{model:.2f}"])
     lines.append("Measured against the model:\n")
@@ -139,16 +152,19 @@ def main():
         table = []
         for n in SIZES:
             length = math.sqrt(n / prm["rho"])
+            gs = ghost_skin(n, prm["skin"])
             cells = []
             for p in RANKS:
                 w = length / p
-                if w < hw:
+                # the domain's refusal: strips narrower than 2 r_max + the ghosts' skin
+                if w < 2.0 * rmax + gs:
                     cells.append("refused")
                 else:
-                    e = efficiency(p, n, length, prm["rho"], hw, prm)
+                    e = efficiency(p, n, length, prm["rho"], hw, prm,
+                                   ghost_reach(rmax, gs))
                     cells.append(f"{e:.2f} (w {w:.0f})")
             table.append([f"10^{round(math.log10(n))}"] + cells)
-        lines.append(f"\n{label}: halo {hw:.1f}; efficiency (strip width w in grain "
+        lines.append(f"\n{label}: halo {hw:.1f}, ghosts' skin {gs:.2g}; efficiency (strip width w in grain "
                      "diameters), square box\n")
         lines.append(md_table(["grains"] + [str(p) for p in RANKS], table))
     write("\n".join(lines), a.out)
