@@ -27,11 +27,12 @@ KEY_SHIFT = np.int64(1) << np.int64(31)
 # (docs/BENCHMARKS.md, session 14: 0.6 at the skin 0.2 of the bench states; 0.5 gave
 # nothing at 10^6 grains, 0.7 the same as 0.6)
 MASTER_SKIN_FACTOR = 3.0
-# ... and it is the default for systems of at least this many grains (session 15: at 576
-# grains a master search costs more than the working builds it saves, 10^4 is even, 10^5
-# and 10^6 gain) in boxes at least this many master cutoffs wide (a strip's halo grows by
+# ... and it is the default for systems of at least this many grains (docs/BENCHMARKS.md,
+# session 15: at 576 grains a master search costs more than the working builds it saves;
+# at 10^4 frictional even and frictionless 6-15% faster, at 10^5 and 10^6 the rebuild a
+# fifth cheaper) in boxes at least this many master cutoffs wide (a strip's halo grows by
 # the skins' difference: such a box still allows as many ranks as this)
-MASTER_MIN_GRAINS = 20000
+MASTER_MIN_GRAINS = 10000
 MASTER_MIN_CUTOFFS = 16
 
 
