@@ -257,14 +257,16 @@ class Simulation:
                               self.scene.run.skin, self.master_skin)
             # by the master references where the checkpoint has them (two-level list:
             # the strips of its master build, where no grain needs to move)
+            two = self.master_skin is not None
             owned = lambda ids, C: dom.owner(  # noqa: E731
-                C[:, K.NC] if C.shape[1] > K.NC else C[:, K.XREF]) == dom.rank
+                C[:, K.NC] if two and C.shape[1] > K.NC else C[:, K.XREF]) == dom.rank
         arrays, attrs = read_checkpoint(path, owned)
         g = arrays["grains"]
         n = g["ids"].size
         from .state import Grains
         C = g["C"]
-        master_refs = C[:, K.NC:K.NC + 2].copy() if C.shape[1] > K.NC else None
+        master_refs = (C[:, K.NC:K.NC + 2].copy()
+                       if self.master_skin is not None and C.shape[1] > K.NC else None)
         grains = Grains(g["G"].copy(), C[:, :K.NC].copy(), g["ids"].copy(), n)
         wa = arrays["walls"]
         walls = Walls(wa["gx"].copy(), wa["side"].copy(), wa["ids"].copy(), wa["start"].copy(),

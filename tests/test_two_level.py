@@ -13,6 +13,7 @@ brought in a pair it lacks, and the working list filtered from it at every build
 - the choice is the system's alone: by its size and width, never by the rank count.
 """
 import os
+import shutil
 import subprocess
 import sys
 
@@ -22,7 +23,7 @@ import pytest
 
 import mpigran.engine as E
 from mpigran.domain import self_world
-from mpigran.io import open_run
+from mpigran.io import open_run, read_checkpoint_attrs
 from mpigran.kernels.neighbors import find_pairs
 from mpigran.simulation import Simulation
 from scenes import assert_same_run, sheared_layer, write_scene
@@ -107,6 +108,10 @@ def test_restart_is_bitwise(tmp_path, two_level, monkeypatch):
             break
     else:
         pytest.fail("every cut came right after a master build")
+    # the same checkpoint restarted on two ranks (each reads its grains by the master
+    # references) in a copy of the cut run
+    two = tmp_path / "two"
+    shutil.copytree(out, two)
     # the restart keeps the checkpoint's lists, not the environment's of the moment
     monkeypatch.setenv("MPIGRAN_MASTER_SKIN", "off")
     again = Simulation(None, None, world=self_world(), progress=False, restart=str(ck))
@@ -114,6 +119,15 @@ def test_restart_is_bitwise(tmp_path, two_level, monkeypatch):
     assert again.run()
     again.close()
     assert_same_run(tmp_path / "full", out)
+    if os.path.exists(MPIEXEC):
+        r = subprocess.run([MPIEXEC, "-n", "2", sys.executable, "-m", "mpigran", "run",
+                            "--restart", str(two / "checkpoint.h5"), "--quiet"],
+                           capture_output=True, text=True, timeout=600,
+                           env={**os.environ, "MPIGRAN_MASTER_SKIN": "off"})
+        assert r.returncode == 0, r.stderr
+        # the run file keeps the first attempt's rank count; the checkpoint is the last's
+        assert read_checkpoint_attrs(two / "checkpoint.h5")["ranks"] == 2
+        assert_same_run(tmp_path / "full", two, "restarted on two ranks, two-level")
 
 
 def test_the_rule_is_the_systems_size_and_width(monkeypatch):
