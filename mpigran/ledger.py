@@ -180,7 +180,11 @@ def record(run_dir, study: str | None = None) -> dict:
         rec["bands"] = band_fractions(final["y"], final["radius"], float(walls["length"][0]),
                                       float(wy[side == 0].max()) + wr,
                                       float(wy[side == 1].min()) - wr)
+    # the first attempt's rank count, and every attempt's (a restart may use another)
+    by_attempt = run.attrs.get("ranks_by_attempt")
     rec.update({"ranks": int(run.attrs.get("ranks", 1)),
+                "ranks_by_attempt": (json.loads(by_attempt) if by_attempt else
+                                     [int(run.attrs.get("ranks", 1))]),
                 "version": run.attrs.get("mpigran_version"), "commit": prov.get("commit"),
                 "cpu": prov.get("cpu"), "host": prov.get("host"),
                 "libraries": prov.get("libraries"), "wall_s": wall, "steps": steps,

@@ -305,6 +305,7 @@ class Simulation:
         if self.world.root:
             self.out_dir = os.path.dirname(os.path.abspath(path))
             self.run_file = RunFile.open_append(os.path.join(self.out_dir, "run.h5"))
+            self.run_file.add_attempt(self.world.size)
             self.run_file.truncate_series(int(attrs["rows"]))
             self.run_file.truncate_snapshots(e.step)
             self.results_so_far = self.run_file.read_results(self.stage_index)

@@ -1,4 +1,5 @@
 """The paper's protocols end to end (issue 4's "must show"), on the paper's 12x12 grains."""
+import json
 import math
 import os
 import subprocess
@@ -245,6 +246,12 @@ def test_restart_on_two_ranks_equals_uninterrupted(tmp_path):
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     assert_same_run(tmp_path / "full", tmp_path / "cut")
+    # the run file says which rank counts made it, and so does its ledger record
+    run_cut = open_run(tmp_path / "cut")
+    assert run_cut.attrs["ranks"] == 1
+    assert json.loads(run_cut.attrs["ranks_by_attempt"]) == [1, 2]
+    from mpigran.ledger import record
+    assert record(tmp_path / "cut")["ranks_by_attempt"] == [1, 2]
 
 
 def test_bad_scene_one_line_error_and_nothing_written(tmp_path):

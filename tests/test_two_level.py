@@ -125,8 +125,8 @@ def test_restart_is_bitwise(tmp_path, two_level, monkeypatch):
                            capture_output=True, text=True, timeout=600,
                            env={**os.environ, "MPIGRAN_MASTER_SKIN": "off"})
         assert r.returncode == 0, r.stderr
-        # the run file keeps the first attempt's rank count; the checkpoint is the last's
         assert read_checkpoint_attrs(two / "checkpoint.h5")["ranks"] == 2
+        assert open_run(two).attrs["ranks_by_attempt"] == "[1, 2]"
         assert_same_run(tmp_path / "full", two, "restarted on two ranks, two-level")
 
 

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from functools import cached_property
 from pathlib import Path
@@ -58,8 +59,18 @@ class RunFile:
         f.attrs["mpigran_version"] = str(version)
         f.attrs["scene"] = str(scene_text)
         f.attrs["ranks"] = int(ranks)
+        # every attempt's rank count (a restart appends its own: ``add_attempt``)
+        f.attrs["ranks_by_attempt"] = json.dumps([int(ranks)])
         f.create_group("series")
         return cls(f, path)
+
+    def add_attempt(self, ranks: int) -> None:
+        """A restart's rank count, after those of the attempts before it (``ranks``
+        stays the first attempt's)."""
+        a = self._f.attrs
+        seen = json.loads(a["ranks_by_attempt"]) if "ranks_by_attempt" in a else \
+            [int(a.get("ranks", 1))]
+        a["ranks_by_attempt"] = json.dumps(seen + [int(ranks)])
 
     @classmethod
     def open_append(cls, path) -> "RunFile":
