@@ -91,13 +91,16 @@ def test_too_many_ranks_refused_with_one_line(tmp_path, ranks):
     scene = sheared_layer(n_side=4, steps=300)
     sp = write_scene(tmp_path / "scene.toml", scene)
     out = tmp_path / "out"
-    rc, so, se, secs = run_job(ranks, sp, out)
+    rc, so, se, secs = run_job(ranks, sp, out, timeout=120)
     assert rc == 2, (rc, se)
     line = _one_line_error(se)
     assert line.startswith("mpigran: error:"), line
     assert f"{ranks} ranks" in line and "at most 2 ranks" in line, line
     assert not out.exists(), "a refused run must write nothing"
-    assert secs < 20
+    # promptly: no rank left waiting in a collective (a hang runs into run_job's kill at
+    # 120 s). Eight ranks oversubscribed on two cores take 10-25 s only to start Python,
+    # numpy, numba and MPI (23 s seen once on the 2-vCPU CI host)
+    assert secs < 45
 
 
 def test_box_of_one_strip_refused_with_one_line(tmp_path):
