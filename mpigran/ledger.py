@@ -24,7 +24,7 @@ import subprocess
 import tomllib
 import numpy as np
 
-from .io.runfile import ResultsRun
+from .io.runfile import ResultsRun, ranks_by_attempt
 
 # Bump a stage's number whenever its rule changes (what it does, when it ends, what it
 # reports): every ledger point made under the old rule is then rerun by the drivers.
@@ -181,10 +181,8 @@ def record(run_dir, study: str | None = None) -> dict:
                                       float(wy[side == 0].max()) + wr,
                                       float(wy[side == 1].min()) - wr)
     # the first attempt's rank count, and every attempt's (a restart may use another)
-    by_attempt = run.attrs.get("ranks_by_attempt")
     rec.update({"ranks": int(run.attrs.get("ranks", 1)),
-                "ranks_by_attempt": (json.loads(by_attempt) if by_attempt else
-                                     [int(run.attrs.get("ranks", 1))]),
+                "ranks_by_attempt": ranks_by_attempt(run.attrs),
                 "version": run.attrs.get("mpigran_version"), "commit": prov.get("commit"),
                 "cpu": prov.get("cpu"), "host": prov.get("host"),
                 "libraries": prov.get("libraries"), "wall_s": wall, "steps": steps,

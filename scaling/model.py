@@ -40,7 +40,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import md_table, write  # noqa: E402
-from mpigran.kernels.neighbors import MASTER_MIN_GRAINS, MASTER_SKIN_FACTOR  # noqa: E402
+from mpigran.kernels.neighbors import master_skin_for  # noqa: E402
 
 T_R = 10.0            # µs per allreduce stage on a cluster (assumed)
 SIZES = (10 ** 6, 10 ** 7, 10 ** 8)
@@ -102,15 +102,6 @@ def fit(results, large, small):
             "skin": one["skin"], "bench_rmax": one["rmax"]}
 
 
-def ghost_skin(n, skin, master=None):
-    """The skin ghosts are chosen for: a measured run's master skin (None: one list), or
-    for a projected square box of n grains the rule's (two lists from
-    ``MASTER_MIN_GRAINS``; such boxes are wide enough)."""
-    if master is not None:
-        return master or skin
-    return MASTER_SKIN_FACTOR * skin if n >= MASTER_MIN_GRAINS else skin
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("strong_json", help="output of scaling/strong.py --json")
@@ -152,7 +143,8 @@ def main():
         table = []
         for n in SIZES:
             length = math.sqrt(n / prm["rho"])
-            gs = ghost_skin(n, prm["skin"])
+            # the skin ghosts are chosen for: the master list's where the rule runs two
+            gs = master_skin_for(prm["skin"], n, length, rmax) or prm["skin"]
             cells = []
             for p in RANKS:
                 w = length / p
@@ -164,8 +156,8 @@ def main():
                                    ghost_reach(rmax, gs))
                     cells.append(f"{e:.2f} (w {w:.0f})")
             table.append([f"10^{round(math.log10(n))}"] + cells)
-        lines.append(f"\n{label}: halo {hw:.1f}, ghosts' skin {gs:.2g}; efficiency (strip width w in grain "
-                     "diameters), square box\n")
+        lines.append(f"\n{label}: halo {hw:.1f}, ghosts' skin {gs:.2g}; efficiency (strip "
+                     "width w in grain diameters), square box\n")
         lines.append(md_table(["grains"] + [str(p) for p in RANKS], table))
     write("\n".join(lines), a.out)
 

@@ -22,6 +22,14 @@ def _snapshot_name(step):
     return f"{step:010d}"
 
 
+def ranks_by_attempt(attrs) -> list:
+    """Every attempt's rank count from a run file's root attributes (a file written
+    before the key: its one ``ranks``)."""
+    if "ranks_by_attempt" in attrs:
+        return [int(r) for r in json.loads(attrs["ranks_by_attempt"])]
+    return [int(attrs.get("ranks", 1))]
+
+
 class RunFile:
     """Writer of run.h5 (SPEC section 5).
 
@@ -68,9 +76,7 @@ class RunFile:
         """A restart's rank count, after those of the attempts before it (``ranks``
         stays the first attempt's)."""
         a = self._f.attrs
-        seen = json.loads(a["ranks_by_attempt"]) if "ranks_by_attempt" in a else \
-            [int(a.get("ranks", 1))]
-        a["ranks_by_attempt"] = json.dumps(seen + [int(ranks)])
+        a["ranks_by_attempt"] = json.dumps(ranks_by_attempt(a) + [int(ranks)])
 
     @classmethod
     def open_append(cls, path) -> "RunFile":
