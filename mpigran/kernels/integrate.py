@@ -112,7 +112,8 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None, ext=None, s
     would book a first-order surplus of its own, ~2.5% of a pair's loss at t_col/50).
 
     A fused pass leaves the owned rows' per-step accumulators cleared for the next force
-    evaluation (the totals are spent by then): one pass over F less per step.
+    evaluation (the totals are spent by then, so they are not stored): one pass over F
+    less per step.
 
     ``A``: the audit rows when the force kernels accumulate the energy audit, or None:
     numba then compiles a pass that neither books nor clears them.
@@ -121,42 +122,111 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None, ext=None, s
     is a neighbour's ghost, and its new X, Y, VX, VY, W go to ``sbuf[slot[i]]`` while
     the row is in cache (a gather of the border rows after the pass would fetch each
     from memory again: the halo's cost, docs/BENCHMARKS.md). None: numba compiles a
-    pass without it."""
+    pass without it.
+
+    The fused pass of every step runs one of four loops compiled apart, frictional or
+    not and with or without the background viscosity: the flags reach ``_close_row`` as
+    constants, so each loop carries no test of them and stores no totals it clears
+    (the pass 15% faster, a whole step 3% at 10^4 and 10^5 grains on the AMD EPYC,
+    docs/BENCHMARKS.md).
+    The arithmetic is the same in all."""
     h = 0.5 * prm[P_DT]
     dt = prm[P_DT]
     L = prm[P_L]
     c = prm[P_VISC]
-    # the displacement extremes in registers (stores to ext in the loop would be
-    # reloaded: numba cannot tell ext from G or C)
-    x0 = x1 = y0 = y1 = -np.inf
-    m2 = 0.0
+    if fused and kick:
+        if frictional:
+            if c != 0.0:
+                e5 = _fused_frictional_visc(G, F, C, n_own, h, dt, L, c, A, slot, sbuf)
+            else:
+                e5 = _fused_frictional(G, F, C, n_own, h, dt, L, c, A, slot, sbuf)
+        elif c != 0.0:
+            e5 = _fused_frictionless_visc(G, F, C, n_own, h, dt, L, c, A, slot, sbuf)
+        else:
+            e5 = _fused_frictionless(G, F, C, n_own, h, dt, L, c, A, slot, sbuf)
+    else:
+        e5 = _close_general(G, F, C, n_own, h, dt, L, c, frictional, fused, kick, A,
+                            slot, sbuf)
+    if ext is not None:
+        x0, x1, y0, y1, m2 = e5
+        _store_extremes(ext, x0, x1, y0, y1, m2)
+
+
+# the fused pass of each kind of step, and every other pass, each its own function: the
+# flags are then constants of one loop (with the other passes' loop inlined in
+# close_step itself, the fused loops ran ~15% slower)
+@njit(cache=True, error_model="numpy")
+def _close_general(G, F, C, n_own, h, dt, L, c, frictional, fused, kick, A, slot, sbuf):
+    return _close_rows(G, F, C, n_own, h, dt, L, c, frictional, c != 0.0, fused, kick,
+                       A, slot, sbuf)
+
+
+@njit(cache=True, error_model="numpy")
+def _fused_frictional(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
+    return _close_rows(G, F, C, n_own, h, dt, L, c, True, False, True, True, A, slot, sbuf)
+
+
+@njit(cache=True, error_model="numpy")
+def _fused_frictional_visc(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
+    return _close_rows(G, F, C, n_own, h, dt, L, c, True, True, True, True, A, slot, sbuf)
+
+
+@njit(cache=True, error_model="numpy")
+def _fused_frictionless(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
+    return _close_rows(G, F, C, n_own, h, dt, L, c, False, False, True, True, A, slot,
+                       sbuf)
+
+
+@njit(cache=True, error_model="numpy")
+def _fused_frictionless_visc(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
+    return _close_rows(G, F, C, n_own, h, dt, L, c, False, True, True, True, A, slot,
+                       sbuf)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _close_rows(G, F, C, n_own, h, dt, L, c, frictional, visc, fused, kick, A, slot,
+                sbuf):
+    """``close_step``'s pass over the owned rows; returns the displacement extremes (in
+    registers: stores to ext in the loop would be reloaded, numba cannot tell ext from
+    G or C)."""
+    e5 = (-np.inf, -np.inf, -np.inf, -np.inf, 0.0)
     for i in range(n_own):
-        vx = G[i, VX]
-        vy = G[i, VY]
-        fx = F[i, FX]
-        fy = F[i, FY]
-        cm = 0.0
-        if c != 0.0:
-            cm = c * C[i, M]
-            fx -= cm * vx
-            fy -= cm * vy
+        e5 = _close_row(G, F, C, i, h, dt, L, c, frictional, visc, fused, kick, A, slot,
+                        sbuf, e5)
+    return e5
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _close_row(G, F, C, i, h, dt, L, c, frictional, visc, fused, kick, A, slot, sbuf, e5):
+    """Row i of ``close_step`` (``visc``: c != 0); returns the extremes extended."""
+    x0, x1, y0, y1, m2 = e5
+    vx = G[i, VX]
+    vy = G[i, VY]
+    fx = F[i, FX]
+    fy = F[i, FY]
+    cm = 0.0
+    if visc:
+        cm = c * C[i, M]
+        fx -= cm * vx
+        fy -= cm * vy
+    tq = 0.0
+    w = 0.0
+    ii = 0.0
+    ci = 0.0
+    if frictional:
+        tq = -G[i, R] * F[i, TQ]
+        if visc:
+            # the background damping also stops spin: a rattler spinning freely would
+            # otherwise keep a relaxation from ever reaching its kinetic threshold
+            w = G[i, W]
+            ci = c / G[i, II]
+            tq -= ci * w
+    if not (fused and kick):
         F[i, FX] = fx
         F[i, FY] = fy
-        tq = 0.0
-        w = 0.0
-        ii = 0.0
-        ci = 0.0
         if frictional:
-            tq = -G[i, R] * F[i, TQ]
-            if c != 0.0:
-                # the background damping also stops spin: a rattler spinning freely would
-                # otherwise keep a relaxation from ever reaching its kinetic threshold
-                w = G[i, W]
-                ci = c / G[i, II]
-                tq -= ci * w
             F[i, TQ] = tq
-        if not kick:
-            continue
+    if kick:
         im = G[i, IM]
         vxh = vx
         vyh = vy
@@ -164,13 +234,13 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None, ext=None, s
         vy = vy + h * fy * im
         if A is not None:
             A[i, A_DAMP] -= (A[i, FDX] * vx + A[i, FDY] * vy) * dt
-        if c != 0.0:
+        if visc:
             C[i, A_VISC] += cm * (vxh * vx + vyh * vy) * dt
         if frictional:
             ii = G[i, II]
             wh = G[i, W]
             w = wh + h * tq * ii
-            if c != 0.0:
+            if visc:
                 C[i, A_VISC] += ci * wh * w * dt
         if fused:
             vx = vx + h * fx * im
@@ -192,8 +262,7 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None, ext=None, s
                 sbuf[s, VX] = vx
                 sbuf[s, VY] = vy
                 sbuf[s, W] = G[i, W]
-    if ext is not None:
-        _store_extremes(ext, x0, x1, y0, y1, m2)
+    return x0, x1, y0, y1, m2
 
 
 @njit(cache=True, error_model="numpy")
