@@ -15,7 +15,8 @@ from mpi4py import MPI
 from .kernels.exact import exact_sum, exact_partials, fix_merge_ranks, FIX_LEN
 from .kernels import layout as K
 from .kernels.integrate import (open_step, close_step, walls_open, walls_close,
-                                rebuild_needed, N_EXT)
+                                rebuild_needed, ref_extremes, grown_bound, bound_safe,
+                                next_tracks, N_EXT)
 from .kernels.loop import local_forces
 from .kernels.neighbors import (id_set, keys_touching, pack_rows,
                                 pack_rows_at,
@@ -562,6 +563,12 @@ class StripDomain:
         self.comm.Allreduce(ext, self._ext_all, op=MPI.MAX)
         need = rebuild_needed(self._ext_all, w.state, skin, cap)
         moved2 = float(self._ext_all[4])
+        # the global bound on the displacements since the build and the last pass's
+        # largest squared speed, as in the loop of one rank (``loop.advance``)
+        bound = np.sqrt(moved2)
+        v2 = float(self._ext_all[5])
+        dt = e.prm[K.P_DT]
+        L = e.prm[K.P_L]
         t2 = clock()
         tm["compute"] += t1 - t0
         tm["halo"] += t1b - t1
@@ -582,6 +589,8 @@ class StripDomain:
                     else:
                         self.shm_unpack(e, e.step % 2)
                 e.rebuild(moved2=moved2)
+                bound = 0.0
+                v2 = 0.0
                 t2 = clock()
                 tm["rebuild"] += t2 - t1
             else:
@@ -599,15 +608,16 @@ class StripDomain:
                          e.audit_rows, clear_from)
             e.step += 1
             last = k == nsteps - 1
+            track = last or next_tracks(bound, v2, w.state, skin, cap, dt, L)
             if not last and self.shm:
                 # the next step's ghost rows go to this rank's window as the pass
                 # writes them, read by the neighbours after this step's collective; two
                 # buffers by parity, so a write never meets a read
                 close_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional, True, True,
-                           e.audit_rows, ext, self._slot, self._own_flat[e.step % 2])
+                           e.audit_rows, ext, self._slot, self._own_flat[e.step % 2], track)
             else:
                 close_step(g.G, e.F, g.C, g.n_own, e.prm, e.frictional, not last, True,
-                           e.audit_rows, ext)
+                           e.audit_rows, ext, None, None, track)
             send[:nacc] = e.accs
             if not last:
                 ext_send[:] = ext
@@ -624,8 +634,23 @@ class StripDomain:
                 walls_open(w.state, e.prm)
                 allx = recv[:, nacc:].reshape(self.P, -1)[:, :N_EXT].view(np.float64)
                 gext = allx.max(axis=0)
-                need = rebuild_needed(gext, w.state, skin, cap)
-                moved2 = float(gext[4])
+                need = None
+                if not track:
+                    e.untracked_steps += 1
+                    v2 = float(gext[5])
+                    bound = grown_bound(bound, v2, w.state, dt, L)
+                    if bound_safe(bound, w.state, skin, cap):
+                        need = False
+                    else:
+                        # the bound no longer rules a rebuild out: the extremes at the
+                        # positions the pass left, one more collective
+                        ref_extremes(g.G, g.C, g.n_own, L, ext)
+                        self.comm.Allreduce(ext, self._ext_all, op=MPI.MAX)
+                        gext = self._ext_all
+                if need is None:
+                    need = rebuild_needed(gext, w.state, skin, cap)
+                    moved2 = float(gext[4])
+                    bound = np.sqrt(moved2)
             t5 = clock()
             tm["compute"] += (t3 - t2) + (t5 - t4)
             tm["reduce"] += t4 - t3b

@@ -112,6 +112,9 @@ class Engine:
         self.step = 0
         self.rebuilds = 0
         self.rebuild_seconds = 0.0      # one rank: wall-clock time in rebuilds (bench)
+        # steps whose integrator pass did not track the displacements, their bound ruling
+        # a rebuild out (``integrate.grown_bound``)
+        self.untracked_steps = 0
         empty = np.zeros(0, np.int64)
         self.pa = self.pb = self.wi = self.wk = empty
         self.runs = (empty, empty)         # each grain's run of the pair list
@@ -454,11 +457,12 @@ class Engine:
         remaining = int(nsteps)
         phase = 0
         while remaining > 0:
-            done, status, moved2 = _advance(g.G, self.F, g.C, g.n_own, self.pa, self.pb,
-                                            self.S, self.wi, self.wk, self.WS, w.gx, w.side,
-                                            w.state, self.prm, self.frictional, self.accs,
-                                            remaining, phase, self.audit_rows)
+            done, status, moved2, untracked = _advance(
+                g.G, self.F, g.C, g.n_own, self.pa, self.pb, self.S, self.wi, self.wk,
+                self.WS, w.gx, w.side, w.state, self.prm, self.frictional, self.accs,
+                remaining, phase, self.audit_rows)
             remaining -= done
+            self.untracked_steps += untracked
             self.step += done
             if status == REBUILD:
                 t0 = time.perf_counter()

@@ -16,7 +16,8 @@ def warm():
     from .state import make_grains
     from .walls import Walls
     from .domain import self_world
-    from .kernels.integrate import close_step, N_EXT
+    from .kernels.integrate import (close_step, ref_extremes, grown_bound, bound_safe,
+                                    next_tracks, N_EXT)
     from .kernels.neighbors import (strip_owners, ghost_slots, pack_rows, pack_rows_at,
                                     unpack_rows, edge_ghosts, kept_rows, keys_touching,
                                     id_set, leaving_histories, row_maps, fill_holes,
@@ -45,10 +46,16 @@ def warm():
         slot = np.full(e.grains.n_own, -1, np.int64)
         slot[0] = 1
         gg = e.grains
-        close_step(gg.G, e.F, gg.C, gg.n_own, e.prm, e.frictional, True, True,
-                   e.audit_rows, np.empty(N_EXT), slot, np.zeros((4, 5)))
-        close_step(gg.G, e.F, gg.C, gg.n_own, e.prm, e.frictional, False, True,
-                   e.audit_rows, np.empty(N_EXT))
+        ext = np.empty(N_EXT)
+        for track in (True, False):
+            close_step(gg.G, e.F, gg.C, gg.n_own, e.prm, e.frictional, True, True,
+                       e.audit_rows, ext, slot, np.zeros((4, 5)), track)
+            close_step(gg.G, e.F, gg.C, gg.n_own, e.prm, e.frictional, False, True,
+                       e.audit_rows, ext, None, None, track)
+        # the displacement bound of several ranks' steps
+        ref_extremes(gg.G, gg.C, gg.n_own, e.L, ext)
+        bound_safe(grown_bound(0.0, 1.0, walls.state, 0.02, e.L), walls.state, 0.2, 1.0)
+        next_tracks(0.0, np.inf, walls.state, 0.2, 1.0, 0.02, e.L)
         # a migration's histories, by rows and by keys, and the rows' maps after it
         nt = gg.n_tot
         leaving_histories(gg.ids, walls.ids, np.full(nt, -1, np.int64), 1, e.pa, e.pb,

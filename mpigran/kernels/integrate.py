@@ -17,7 +17,8 @@ from .contact import clear_row
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _drift(G, C, i, vx, vy, dt, L):
+def _move(G, i, vx, vy, dt, L):
+    """Drift row i by (vx, vy) dt and wrap it into [0, L); returns the new (x, y)."""
     x = G[i, X] + dt * vx
     y = G[i, Y] + dt * vy
     while x < 0.0:
@@ -26,20 +27,31 @@ def _drift(G, C, i, vx, vy, dt, L):
         x -= L
     G[i, X] = x
     G[i, Y] = y
-    # displacement since the last build, by minimum image across the seam
+    return x, y
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _from_ref(C, i, x, y, L):
+    """Row i's displacement since the last build, by minimum image across the seam."""
     ddx = x - C[i, XREF]
     if ddx > 0.5 * L:
         ddx -= L
     elif ddx < -0.5 * L:
         ddx += L
-    ddy = y - C[i, YREF]
-    return ddx, ddy
+    return ddx, y - C[i, YREF]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _drift(G, C, i, vx, vy, dt, L):
+    x, y = _move(G, i, vx, vy, dt, L)
+    return _from_ref(C, i, x, y, L)
 
 
 # the extremes of the grains' displacements since the last build that decide a rebuild:
-# largest x, largest -x, largest y, largest -y, largest squared length (all maxima, so
-# that several ranks' combine by a max)
-N_EXT = 5
+# largest x, largest -x, largest y, largest -y, largest squared length, and the largest
+# squared drift velocity of a pass that did not track them (``grown_bound``; all maxima,
+# so that several ranks' combine by a max)
+N_EXT = 6
 
 
 @njit(cache=True, inline="always")
@@ -51,12 +63,73 @@ def _extend(x0, x1, y0, y1, m2, ddx, ddy):
 
 
 @njit(cache=True, inline="always")
-def _store_extremes(ext, x0, x1, y0, y1, m2):
+def _store_extremes(ext, x0, x1, y0, y1, m2, v2):
     ext[0] = x0
     ext[1] = x1
     ext[2] = y0
     ext[3] = y1
     ext[4] = m2
+    ext[5] = v2
+
+
+@njit(cache=True, error_model="numpy")
+def ref_extremes(G, C, n_own, L, ext):
+    """The displacement extremes of rows [0, n_own) at their current positions, the very
+    values a tracking pass leaves (``close_step``): for a pass that did not track, when
+    its bound no longer rules a rebuild out. ext[5] is left as it is."""
+    x0 = x1 = y0 = y1 = -np.inf
+    m2 = 0.0
+    for i in range(n_own):
+        ddx, ddy = _from_ref(C, i, G[i, X], G[i, Y], L)
+        x0, x1, y0, y1, m2 = _extend(x0, x1, y0, y1, m2, ddx, ddy)
+    _store_extremes(ext, x0, x1, y0, y1, m2, ext[5])
+
+
+# A pass need not track the displacements while a bound on them rules a rebuild out:
+# after a tracking pass, no grain has moved farther than D = sqrt(ext[4]) since the
+# build, and each step then adds at most dt times the largest speed of its drift
+# (ext[5]) to any grain's displacement, and rounding: a position's sum rounds by half
+# an ulp a step (at most 2^-53 of the box's extent), the displacement's difference
+# once more; 2^-48 of the extent a step, and 1e-9 of the speed, are far above both.
+# A bound that says no rebuild is then what the tracked extremes would say too, so the
+# rebuilds come on the very steps they came before, on any number of ranks (every rank
+# holds the same global bound).
+BOUND_SLACK = 1e-9
+ROUND_SLACK = 2.0 ** -48
+
+
+@njit(cache=True, error_model="numpy")
+def grown_bound(D, v2, Wst, dt, L):
+    """The bound on every displacement since the build after a step whose largest
+    squared drift speed was v2, from the bound D before it."""
+    extent = L + abs(Wst[0, WY]) + abs(Wst[Wst.shape[0] - 1, WY])
+    return D + dt * np.sqrt(v2) * (1.0 + BOUND_SLACK) + ROUND_SLACK * extent
+
+
+@njit(cache=True, error_model="numpy")
+def bound_safe(D, Wst, skin, cap):
+    """Whether ``rebuild_needed`` is False for every set of displacements of length at
+    most D (each of its three tests, with a margin for its own rounding)."""
+    Dm = D * (1.0 + BOUND_SLACK)
+    lim = 1.0 - BOUND_SLACK
+    if Dm * Dm > cap * cap * lim or 4.0 * Dm * Dm > skin * skin * lim:
+        return False
+    for side in range(Wst.shape[0]):
+        wdx = Wst[side, WOFF] - Wst[side, WOFFREF]
+        wdy = Wst[side, WY] - Wst[side, WYREF]
+        a = Dm + np.sqrt(wdx * wdx + wdy * wdy)
+        if a * a > skin * skin * lim:
+            return False
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def next_tracks(D, v2, Wst, skin, cap, dt, L):
+    """Whether the next pass should track the displacements: unless the bound, grown
+    by a step at twice the speed v2 of the last untracked pass (0 when there was none
+    since the build), would still rule a rebuild out. A guess: a pass that did not
+    track and finds its bound too loose is followed by ``ref_extremes``."""
+    return not bound_safe(grown_bound(D, 4.0 * v2, Wst, dt, L), Wst, skin, cap)
 
 
 @njit(cache=True, error_model="numpy")
@@ -98,12 +171,16 @@ def rebuild_needed(ext, Wst, skin, cap):
 
 @njit(cache=True, error_model="numpy")
 def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None, ext=None, slot=None,
-               sbuf=None):
+               sbuf=None, track=True):
     """Turn the accumulated contact forces into totals (contacts, then the background
     viscous force), close the step with a half kick and, if ``fused``, open the next
     (half kick, drift, wrap), leaving the extremes of the displacements since the last
-    build in ``ext`` (a fused pass needs it; they are -inf unless fused). ``kick=False``
-    only forms the totals (the start of a run).
+    build in ``ext`` (a fused pass needs it; they are -inf unless fused).
+    ``track=False``: a fused pass that leaves instead the largest squared velocity of
+    its drift in ext[5] (the extremes -inf), for a step whose displacement bound may
+    rule a rebuild out (``grown_bound``): it spares the pass the build positions' reads
+    (ext[5] is 0 after a tracked pass).
+    ``kick=False`` only forms the totals (the start of a run).
 
     The closing kick books the audit's dashpot and viscous losses as the work of those
     forces over the step, -F . v dt with the closing velocity v^(n+1): the forces see the
@@ -134,72 +211,113 @@ def close_step(G, F, C, n_own, prm, frictional, fused, kick, A=None, ext=None, s
     dt = prm[P_DT]
     L = prm[P_L]
     c = prm[P_VISC]
-    if fused and kick:
+    if fused and kick and track:
         if frictional:
             if c != 0.0:
-                e5 = _fused_frictional_visc(G, F, C, n_own, h, dt, L, c, A, slot, sbuf)
+                e5 = _frictional_visc_tracked(G, F, C, n_own, h, dt, L, c, A,
+                                              slot, sbuf)
             else:
-                e5 = _fused_frictional(G, F, C, n_own, h, dt, L, c, A, slot, sbuf)
+                e5 = _frictional_tracked(G, F, C, n_own, h, dt, L, c, A, slot, sbuf)
         elif c != 0.0:
-            e5 = _fused_frictionless_visc(G, F, C, n_own, h, dt, L, c, A, slot, sbuf)
+            e5 = _frictionless_visc_tracked(G, F, C, n_own, h, dt, L, c, A, slot, sbuf)
         else:
-            e5 = _fused_frictionless(G, F, C, n_own, h, dt, L, c, A, slot, sbuf)
+            e5 = _frictionless_tracked(G, F, C, n_own, h, dt, L, c, A, slot, sbuf)
+    elif fused and kick:
+        if frictional:
+            if c != 0.0:
+                e5 = _frictional_visc_untracked(G, F, C, n_own, h, dt, L, c, A,
+                                                slot, sbuf)
+            else:
+                e5 = _frictional_untracked(G, F, C, n_own, h, dt, L, c, A, slot, sbuf)
+        elif c != 0.0:
+            e5 = _frictionless_visc_untracked(G, F, C, n_own, h, dt, L, c, A,
+                                              slot, sbuf)
+        else:
+            e5 = _frictionless_untracked(G, F, C, n_own, h, dt, L, c, A, slot, sbuf)
     else:
         e5 = _close_general(G, F, C, n_own, h, dt, L, c, frictional, fused, kick, A,
                             slot, sbuf)
     if ext is not None:
-        x0, x1, y0, y1, m2 = e5
-        _store_extremes(ext, x0, x1, y0, y1, m2)
+        x0, x1, y0, y1, m2, v2 = e5
+        _store_extremes(ext, x0, x1, y0, y1, m2, v2)
 
 
-# the fused pass of each kind of step, and every other pass, each its own function: the
-# flags are then constants of one loop (with the other passes' loop inlined in
-# close_step itself, the fused loops ran ~15% slower)
+# the fused pass of each kind of step, tracked or not, and every other pass, each its
+# own function: the flags are then constants of one loop (with two loops in one function,
+# as with the other passes' loop inlined in close_step itself, the fused loops ran
+# 8-15% slower)
 @njit(cache=True, error_model="numpy")
 def _close_general(G, F, C, n_own, h, dt, L, c, frictional, fused, kick, A, slot, sbuf):
     return _close_rows(G, F, C, n_own, h, dt, L, c, frictional, c != 0.0, fused, kick,
-                       A, slot, sbuf)
+                       True, A, slot, sbuf)
 
 
 @njit(cache=True, error_model="numpy")
-def _fused_frictional(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
-    return _close_rows(G, F, C, n_own, h, dt, L, c, True, False, True, True, A, slot, sbuf)
+def _frictional_tracked(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
+    return _close_rows(G, F, C, n_own, h, dt, L, c, True, False, True, True, True, A,
+                       slot, sbuf)
 
 
 @njit(cache=True, error_model="numpy")
-def _fused_frictional_visc(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
-    return _close_rows(G, F, C, n_own, h, dt, L, c, True, True, True, True, A, slot, sbuf)
+def _frictional_untracked(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
+    return _close_rows(G, F, C, n_own, h, dt, L, c, True, False, True, True, False, A,
+                       slot, sbuf)
 
 
 @njit(cache=True, error_model="numpy")
-def _fused_frictionless(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
-    return _close_rows(G, F, C, n_own, h, dt, L, c, False, False, True, True, A, slot,
-                       sbuf)
+def _frictional_visc_tracked(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
+    return _close_rows(G, F, C, n_own, h, dt, L, c, True, True, True, True, True, A,
+                       slot, sbuf)
 
 
 @njit(cache=True, error_model="numpy")
-def _fused_frictionless_visc(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
-    return _close_rows(G, F, C, n_own, h, dt, L, c, False, True, True, True, A, slot,
-                       sbuf)
+def _frictional_visc_untracked(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
+    return _close_rows(G, F, C, n_own, h, dt, L, c, True, True, True, True, False, A,
+                       slot, sbuf)
+
+
+@njit(cache=True, error_model="numpy")
+def _frictionless_tracked(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
+    return _close_rows(G, F, C, n_own, h, dt, L, c, False, False, True, True, True, A,
+                       slot, sbuf)
+
+
+@njit(cache=True, error_model="numpy")
+def _frictionless_untracked(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
+    return _close_rows(G, F, C, n_own, h, dt, L, c, False, False, True, True, False, A,
+                       slot, sbuf)
+
+
+@njit(cache=True, error_model="numpy")
+def _frictionless_visc_tracked(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
+    return _close_rows(G, F, C, n_own, h, dt, L, c, False, True, True, True, True, A,
+                       slot, sbuf)
+
+
+@njit(cache=True, error_model="numpy")
+def _frictionless_visc_untracked(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
+    return _close_rows(G, F, C, n_own, h, dt, L, c, False, True, True, True, False, A,
+                       slot, sbuf)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _close_rows(G, F, C, n_own, h, dt, L, c, frictional, visc, fused, kick, A, slot,
-                sbuf):
+def _close_rows(G, F, C, n_own, h, dt, L, c, frictional, visc, fused, kick, track, A,
+                slot, sbuf):
     """``close_step``'s pass over the owned rows; returns the displacement extremes (in
     registers: stores to ext in the loop would be reloaded, numba cannot tell ext from
     G or C)."""
-    e5 = (-np.inf, -np.inf, -np.inf, -np.inf, 0.0)
+    e6 = (-np.inf, -np.inf, -np.inf, -np.inf, 0.0, 0.0)
     for i in range(n_own):
-        e5 = _close_row(G, F, C, i, h, dt, L, c, frictional, visc, fused, kick, A, slot,
-                        sbuf, e5)
-    return e5
+        e6 = _close_row(G, F, C, i, h, dt, L, c, frictional, visc, fused, kick, track, A,
+                        slot, sbuf, e6)
+    return e6
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _close_row(G, F, C, i, h, dt, L, c, frictional, visc, fused, kick, A, slot, sbuf, e5):
+def _close_row(G, F, C, i, h, dt, L, c, frictional, visc, fused, kick, track, A, slot,
+               sbuf, e6):
     """Row i of ``close_step`` (``visc``: c != 0); returns the extremes extended."""
-    x0, x1, y0, y1, m2 = e5
+    x0, x1, y0, y1, m2, v2 = e6
     vx = G[i, VX]
     vy = G[i, VY]
     fx = F[i, FX]
@@ -245,8 +363,13 @@ def _close_row(G, F, C, i, h, dt, L, c, frictional, visc, fused, kick, A, slot, 
         if fused:
             vx = vx + h * fx * im
             vy = vy + h * fy * im
-            ddx, ddy = _drift(G, C, i, vx, vy, dt, L)
-            x0, x1, y0, y1, m2 = _extend(x0, x1, y0, y1, m2, ddx, ddy)
+            x, y = _move(G, i, vx, vy, dt, L)
+            if track:
+                ddx, ddy = _from_ref(C, i, x, y, L)
+                x0, x1, y0, y1, m2 = _extend(x0, x1, y0, y1, m2, ddx, ddy)
+            else:
+                s2 = vx * vx + vy * vy
+                v2 = s2 if s2 > v2 else v2
             if frictional:
                 w = w + h * tq * ii
             clear_row(F, A, i)
@@ -262,18 +385,19 @@ def _close_row(G, F, C, i, h, dt, L, c, frictional, visc, fused, kick, A, slot, 
                 sbuf[s, VX] = vx
                 sbuf[s, VY] = vy
                 sbuf[s, W] = G[i, W]
-    return x0, x1, y0, y1, m2
+    return x0, x1, y0, y1, m2, v2
 
 
 @njit(cache=True, error_model="numpy")
 def open_step(G, F, C, n_own, prm, frictional, ext):
     """Open a step from the stored totals: half kick, drift, wrap; leaves the extremes
-    of the displacements since the last build in ``ext``."""
+    of the displacements since the last build in ``ext`` (``close_step``'s six)."""
     h = 0.5 * prm[P_DT]
     dt = prm[P_DT]
     L = prm[P_L]
     x0 = x1 = y0 = y1 = -np.inf
     m2 = 0.0
+    v2 = 0.0
     for i in range(n_own):
         im = G[i, IM]
         vx = G[i, VX] + h * F[i, FX] * im
@@ -284,7 +408,8 @@ def open_step(G, F, C, n_own, prm, frictional, ext):
             G[i, W] = G[i, W] + h * F[i, TQ] * G[i, II]
         ddx, ddy = _drift(G, C, i, vx, vy, dt, L)
         x0, x1, y0, y1, m2 = _extend(x0, x1, y0, y1, m2, ddx, ddy)
-    _store_extremes(ext, x0, x1, y0, y1, m2)
+        v2 = max(v2, vx * vx + vy * vy)
+    _store_extremes(ext, x0, x1, y0, y1, m2, v2)
 
 
 @njit(cache=True, error_model="numpy")

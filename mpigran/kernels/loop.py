@@ -6,11 +6,11 @@ the global wall-force reduction in between (``domain.py``); the arithmetic is th
 import numpy as np
 from numba import njit
 
-from .layout import WFX, WFY, P_DT, P_SKIN, P_CELL
+from .layout import WFX, WFY, P_DT, P_SKIN, P_CELL, P_L
 from .contact import clear_forces, pair_forces_frictional, pair_forces_frictionless, wall_forces
 from .exact import fix_value
 from .integrate import (close_step, open_step, walls_open, walls_close, rebuild_needed,
-                        N_EXT)
+                        ref_extremes, grown_bound, bound_safe, next_tracks, N_EXT)
 
 DONE, REBUILD = 0, 1
 
@@ -50,18 +50,30 @@ def advance(G, F, C, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictio
     lists may miss a contact (``rebuild_needed``). ``A``: the audit rows, or None for a loop
     without the energy audit. Returns (steps completed, DONE or REBUILD, the largest
     squared displacement since the last build: at REBUILD that of the drifted positions
-    the rebuild will see, which spares the rebuild its own pass over the grains)."""
+    the rebuild will see, which spares the rebuild its own pass over the grains, and how
+    many of the steps' passes did not track the displacements, their bound ruling a
+    rebuild out)."""
     done = 0
+    untracked = 0
     if nsteps <= 0:
-        return 0, DONE, 0.0
+        return 0, DONE, 0.0, 0
     skin = prm[P_SKIN]
     cap = 0.5 * prm[P_CELL]
+    dt = prm[P_DT]
+    L = prm[P_L]
     ext = np.empty(N_EXT)
+    # the bound on the displacements since the build (``integrate.grown_bound``) and
+    # the largest squared speed of the last untracked pass; after a rebuild (phase 1)
+    # the grains are at their build positions
+    D = 0.0
+    v2 = 0.0
     if phase == 0:
         open_step(G, F, C, n_own, prm, frictional, ext)
         walls_open(Wst, prm)
         if rebuild_needed(ext, Wst, skin, cap):
-            return 0, REBUILD, ext[4]
+            return 0, REBUILD, ext[4], 0
+        D = np.sqrt(ext[4])
+        v2 = ext[5]
     clear_from = 0
     while True:
         local_forces(G, F, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictional,
@@ -72,9 +84,18 @@ def advance(G, F, C, n_own, pa, pb, S, wi, wk, WS, wgx, wside, Wst, prm, frictio
         if done == nsteps:
             close_step(G, F, C, n_own, prm, frictional, False, True, A, ext)
             walls_close(Wst, prm)
-            return done, DONE, ext[4]
-        close_step(G, F, C, n_own, prm, frictional, True, True, A, ext)
+            return done, DONE, ext[4], untracked
+        track = next_tracks(D, v2, Wst, skin, cap, dt, L)
+        close_step(G, F, C, n_own, prm, frictional, True, True, A, ext, None, None, track)
         walls_close(Wst, prm)
         walls_open(Wst, prm)
+        if not track:
+            untracked += 1
+            v2 = ext[5]
+            D = grown_bound(D, v2, Wst, dt, L)
+            if bound_safe(D, Wst, skin, cap):
+                continue
+            ref_extremes(G, C, n_own, L, ext)
         if rebuild_needed(ext, Wst, skin, cap):
-            return done, REBUILD, ext[4]
+            return done, REBUILD, ext[4], untracked
+        D = np.sqrt(ext[4])

@@ -50,12 +50,19 @@ def test_two_ranks_equal_one(tmp_path_factory, shear):
     assert moved > 20, "the scene must make grains migrate"
     problem = None
     if w.root:
-        _run(scene, os.path.join(base, "ser"), self_world())
+        ser = _run(scene, os.path.join(base, "ser"), self_world())
         a = open_run(os.path.join(base, "ser"))
         b = open_run(os.path.join(base, "par"))
         bad = _differences(a, b)
         if b.attrs["ranks"] != 2:
             bad.append("ranks attribute")
+        # the rebuilds on the same steps: a late one need not change a bit when no grain
+        # has changed cells, so count them; and the passes that skip tracking the
+        # displacements by their bound (``integrate.grown_bound``) did run on two ranks
+        if ser.engine.rebuilds != par.engine.rebuilds:
+            bad.append(f"rebuilds {ser.engine.rebuilds} vs {par.engine.rebuilds}")
+        if not par.engine.untracked_steps > par.engine.step // 4:
+            bad.append(f"untracked passes {par.engine.untracked_steps}")
         problem = ", ".join(bad) or None
     problem = w.bcast(problem)        # both ranks fail together (no hang)
     assert problem is None, f"two ranks differ from one in {problem}"
