@@ -303,88 +303,82 @@ def _frictionless_visc_untracked(G, F, C, n_own, h, dt, L, c, A, slot, sbuf):
 @njit(cache=True, error_model="numpy", inline="always")
 def _close_rows(G, F, C, n_own, h, dt, L, c, frictional, visc, fused, kick, track, A,
                 slot, sbuf):
-    """``close_step``'s pass over the owned rows; returns the displacement extremes (in
-    registers: stores to ext in the loop would be reloaded, numba cannot tell ext from
-    G or C)."""
-    e6 = (-np.inf, -np.inf, -np.inf, -np.inf, 0.0, 0.0)
+    """``close_step``'s pass over the owned rows (``visc``: c != 0); returns the
+    displacement extremes and the largest squared drift speed (in registers: stores to
+    ext in the loop would be reloaded, numba cannot tell ext from G or C). The loop's
+    body is written out here: arrays handed to a function inlined in the loop would be
+    reference-counted at every row (the pass 2.5x slower with ``slot``, ``sbuf``)."""
+    x0 = x1 = y0 = y1 = -np.inf
+    m2 = 0.0
+    v2 = 0.0
     for i in range(n_own):
-        e6 = _close_row(G, F, C, i, h, dt, L, c, frictional, visc, fused, kick, track, A,
-                        slot, sbuf, e6)
-    return e6
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _close_row(G, F, C, i, h, dt, L, c, frictional, visc, fused, kick, track, A, slot,
-               sbuf, e6):
-    """Row i of ``close_step`` (``visc``: c != 0); returns the extremes extended."""
-    x0, x1, y0, y1, m2, v2 = e6
-    vx = G[i, VX]
-    vy = G[i, VY]
-    fx = F[i, FX]
-    fy = F[i, FY]
-    cm = 0.0
-    if visc:
-        cm = c * C[i, M]
-        fx -= cm * vx
-        fy -= cm * vy
-    tq = 0.0
-    w = 0.0
-    ii = 0.0
-    ci = 0.0
-    if frictional:
-        tq = -G[i, R] * F[i, TQ]
+        vx = G[i, VX]
+        vy = G[i, VY]
+        fx = F[i, FX]
+        fy = F[i, FY]
+        cm = 0.0
         if visc:
-            # the background damping also stops spin: a rattler spinning freely would
-            # otherwise keep a relaxation from ever reaching its kinetic threshold
-            w = G[i, W]
-            ci = c / G[i, II]
-            tq -= ci * w
-    if not (fused and kick):
-        F[i, FX] = fx
-        F[i, FY] = fy
+            cm = c * C[i, M]
+            fx -= cm * vx
+            fy -= cm * vy
+        tq = 0.0
+        w = 0.0
+        ii = 0.0
+        ci = 0.0
         if frictional:
-            F[i, TQ] = tq
-    if kick:
-        im = G[i, IM]
-        vxh = vx
-        vyh = vy
-        vx = vx + h * fx * im
-        vy = vy + h * fy * im
-        if A is not None:
-            A[i, A_DAMP] -= (A[i, FDX] * vx + A[i, FDY] * vy) * dt
-        if visc:
-            C[i, A_VISC] += cm * (vxh * vx + vyh * vy) * dt
-        if frictional:
-            ii = G[i, II]
-            wh = G[i, W]
-            w = wh + h * tq * ii
+            tq = -G[i, R] * F[i, TQ]
             if visc:
-                C[i, A_VISC] += ci * wh * w * dt
-        if fused:
+                # the background damping also stops spin: a rattler spinning freely would
+                # otherwise keep a relaxation from ever reaching its kinetic threshold
+                w = G[i, W]
+                ci = c / G[i, II]
+                tq -= ci * w
+        if not (fused and kick):
+            F[i, FX] = fx
+            F[i, FY] = fy
+            if frictional:
+                F[i, TQ] = tq
+        if kick:
+            im = G[i, IM]
+            vxh = vx
+            vyh = vy
             vx = vx + h * fx * im
             vy = vy + h * fy * im
-            x, y = _move(G, i, vx, vy, dt, L)
-            if track:
-                ddx, ddy = _from_ref(C, i, x, y, L)
-                x0, x1, y0, y1, m2 = _extend(x0, x1, y0, y1, m2, ddx, ddy)
-            else:
-                s2 = vx * vx + vy * vy
-                v2 = s2 if s2 > v2 else v2
+            if A is not None:
+                A[i, A_DAMP] -= (A[i, FDX] * vx + A[i, FDY] * vy) * dt
+            if visc:
+                C[i, A_VISC] += cm * (vxh * vx + vyh * vy) * dt
             if frictional:
-                w = w + h * tq * ii
-            clear_row(F, A, i)
-        G[i, VX] = vx
-        G[i, VY] = vy
-        if frictional:
-            G[i, W] = w
-        if slot is not None and fused:
-            s = slot[i]
-            if s >= 0:
-                sbuf[s, X] = G[i, X]
-                sbuf[s, Y] = G[i, Y]
-                sbuf[s, VX] = vx
-                sbuf[s, VY] = vy
-                sbuf[s, W] = G[i, W]
+                ii = G[i, II]
+                wh = G[i, W]
+                w = wh + h * tq * ii
+                if visc:
+                    C[i, A_VISC] += ci * wh * w * dt
+            if fused:
+                vx = vx + h * fx * im
+                vy = vy + h * fy * im
+                x, y = _move(G, i, vx, vy, dt, L)
+                if track:
+                    ddx, ddy = _from_ref(C, i, x, y, L)
+                    x0, x1, y0, y1, m2 = _extend(x0, x1, y0, y1, m2, ddx, ddy)
+                else:
+                    s2 = vx * vx + vy * vy
+                    v2 = s2 if s2 > v2 else v2
+                if frictional:
+                    w = w + h * tq * ii
+                clear_row(F, A, i)
+            G[i, VX] = vx
+            G[i, VY] = vy
+            if frictional:
+                G[i, W] = w
+            if slot is not None and fused:
+                s = slot[i]
+                if s >= 0:
+                    sbuf[s, X] = G[i, X]
+                    sbuf[s, Y] = G[i, Y]
+                    sbuf[s, VX] = vx
+                    sbuf[s, VY] = vy
+                    sbuf[s, W] = G[i, W]
     return x0, x1, y0, y1, m2, v2
 
 
