@@ -5,6 +5,10 @@ exchange, reordering, pair search, wall pairs, history table and look-up, the
 collectives) in timers and runs ``mpigran bench`` on a scene:
 
     mpiexec -n 2 python scaling/rebuild_profile.py jobs/bench/c316_shear.toml --steps 1000
+
+``--clock thread`` times each part by the thread's CPU time instead of the wall clock:
+the host taking the core away then costs nothing, so the work of each part stands out
+on a noisy shared host (a collective's wait still counts: MPICH polls while it waits).
 """
 import argparse
 import collections
@@ -18,6 +22,8 @@ from mpigran.scene import load_scene
 
 T = collections.defaultdict(float)
 C = collections.Counter()
+CLOCK = {"wall": time.perf_counter, "thread": time.thread_time}
+clock = time.perf_counter
 
 
 def timed(mod, name, label=None):
@@ -25,11 +31,11 @@ def timed(mod, name, label=None):
     label = label or name
 
     def wrap(*a, **k):
-        t0 = time.perf_counter()
+        t0 = clock()
         try:
             return f(*a, **k)
         finally:
-            T[label] += time.perf_counter() - t0
+            T[label] += clock() - t0
             C[label] += 1
     setattr(mod, name, wrap)
 
@@ -39,11 +45,15 @@ def main():
     ap.add_argument("scene")
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--clock", choices=sorted(CLOCK), default="wall")
     a = ap.parse_args()
+    global clock
+    clock = CLOCK[a.clock]
     for name in ("max_jump2", "owned_order", "find_pairs", "find_wall_pairs",
                  "history_table", "lookup_history", "lost_histories",
                  "carry_pair_history", "carry_wall_history", "row_maps",
-                 "lookup_new_rows"):
+                 "lookup_new_rows", "filter_pairs", "carry_by_master",
+                 "displacement_extremes"):
         timed(E, name)
     for name in ("leaving_histories", "kept_rows", "fill_holes", "keys_touching"):
         timed(D, name)
@@ -52,6 +62,9 @@ def main():
     timed(D.StripDomain, "_exchange")
     timed(D.World, "any")
     timed(D.World, "int_sum")
+    timed(D.World, "max_array")
+    import mpigran.state as St
+    timed(St.Grains, "permute_owned")
     timed(E.Engine, "rebuild")
     # the warm-up (compilation included) ends at bench's first barrier: start there
     barrier = D.World.barrier
