@@ -53,7 +53,8 @@ def scene_hash(scene_text: str) -> str:
     return hashlib.sha256(scene_text.encode()).hexdigest()
 
 
-def _git_commit():
+def git_commit():
+    """The commit of this mpigran's source tree (``+dirty`` if changed), or None."""
     here = os.path.dirname(os.path.abspath(__file__))
     try:
         head = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True,
@@ -85,7 +86,7 @@ def provenance(mpi=None) -> dict:
     import numba
     libs = {"python": platform.python_version(), "numpy": numpy.__version__,
             "numba": numba.__version__, **(mpi or {})}
-    return {"commit": _git_commit(), "cpu": _cpu(), "host": platform.node(),
+    return {"commit": git_commit(), "cpu": _cpu(), "host": platform.node(),
             "libraries": libs}
 
 

@@ -556,6 +556,63 @@ def test_array_task_checkpoints_on_term_and_requeues(tmp_path):
     assert "--point 0" in text and "stopped" in text
 
 
+def test_a_parked_point_continues_on_another_machine(tmp_path, monkeypatch):
+    """--park: a point stopped by SIGTERM leaves gzip copies of its checkpoint and run.h5
+    beside the ledger; a driver with a new, empty sweep directory (another machine)
+    continues the point from them, finishes it with the results and step count of a run
+    never stopped, bit for bit, and deletes the copy. A copy whose commit is not the
+    driver's is left alone."""
+    from dataclasses import replace
+    from mpigran import ledger
+    ledger_dir = tmp_path / "data" / "study"
+    slow = ["stages.1.ke_threshold=1e-40", "stages.1.max_steps=1500000"]
+    sets = [a for o in slow for a in ("--set", o)]
+    args = [*TINY, "--nu", "0.8", *sets, "--workers", "1", "--no-report"]
+    p = replace(_tiny_point(0.8), overrides=[*_tiny_point(0.8).overrides, *slow])
+    first = tmp_path / "a"
+    proc = subprocess.Popen([sys.executable, DRIVER, *args, "--ledger", str(ledger_dir),
+                             "--park", "--out", str(first)], cwd=ROOT, env=_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    log = os.path.join(p.out(str(first)), "log.txt")
+    deadline = time.time() + 60
+    while time.time() < deadline and proc.poll() is None:
+        if os.path.isfile(log) and "stage 1" in open(log).read():
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.stdout.read()
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGTERM)
+    text, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 143 and "parked in" in text, text
+    parked = tmp_path / "data" / "parked" / "study" / p.name
+    assert sorted(os.listdir(parked)) == ["checkpoint.h5.gz", "parked.json", "run.h5.gz"]
+    meta = json.loads((parked / "parked.json").read_text())
+    assert meta["step"] > 0 and meta["commit"] == ledger.git_commit()
+    assert meta["scene_hash"] == ledger.scene_hash(p.scene_text())
+    # a copy made by another commit is not continued here
+    monkeypatch.setattr(LIB.LAUNCH, "ledger", str(ledger_dir))
+    other = dict(meta, commit="0" * 40)
+    (parked / "parked.json").write_text(json.dumps(other))
+    note = LIB.unpark_point(p, str(tmp_path / "elsewhere"))
+    assert "left alone" in note
+    assert not os.path.exists(os.path.join(p.out(str(tmp_path / "elsewhere")), "checkpoint.h5"))
+    (parked / "parked.json").write_text(json.dumps(meta))
+    # another machine: an empty sweep directory, the same ledger
+    second = _driver(*args, "--ledger", str(ledger_dir), "--out", str(tmp_path / "b"))
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert "from its parked copy" in second.stdout and not parked.exists()
+    (h1, _), = _log_runs(os.path.join(p.out(str(tmp_path / "b")), "driver.log"))
+    assert "--restart" in h1
+    # the same point never stopped
+    whole = _driver(*args, "--ledger", str(tmp_path / "data2" / "study"),
+                    "--out", str(tmp_path / "c"))
+    assert whole.returncode == 0, whole.stdout + whole.stderr
+    rec = ledger.read_point(ledger_dir / f"{p.name}.json")
+    ref = ledger.read_point(tmp_path / "data2" / "study" / f"{p.name}.json")
+    assert rec["steps"] == ref["steps"] and rec["scene_hash"] == ref["scene_hash"]
+    assert ledger.compare_results(rec["results"], ref["results"]) == []
+
+
 def test_ledger_points_are_done_on_any_machine(tmp_path):
     """A finished point writes its ledger file; a sweep into a new directory with the
     same ledger runs nothing, and its report is the run directories' report; a point

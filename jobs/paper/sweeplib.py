@@ -23,12 +23,21 @@ Taking over is race-free: whoever changes an existing lock (a claimant replacing
 one, the holder's heartbeat, its release) first creates, with O_EXCL, a file named after
 that lock's token, so of two claimants only one replaces it, and a heartbeat never writes
 back a lock taken over meanwhile.
+
+A point longer than a machine's stay (``--park``, with a ledger): when SIGTERM stops it,
+its checkpoint and run.h5 are kept gzipped in ``docs/data/parked/<study>/<point>/`` with
+``parked.json`` (scene hash, protocol, the run's commit, step, host, date), to be
+committed; a driver elsewhere whose run directory has no checkpoint of the point starts
+from that copy when the scene, the protocol and its own commit are the run's (a
+continuation on another commit would mix two codes' bits), and the copy is deleted when
+the point's ledger file is written. ``--park-stopped`` parks the points already stopped.
 """
 from __future__ import annotations
 
 import argparse
 import datetime
 import errno
+import gzip
 import hashlib
 import json
 import os
@@ -72,6 +81,7 @@ class Launch:
     ranks: int = 1
     launcher: str | None = None
     ledger: str | None = None
+    park: bool = False
 
     def prefix(self):
         if self.ranks <= 1 and not self.launcher:
@@ -140,6 +150,92 @@ def record_point(point, root):
     from mpigran import ledger
     study = os.path.basename(os.path.normpath(LAUNCH.ledger))
     ledger.write_point(point.ledger_file(LAUNCH.ledger), ledger.record(point.out(root), study))
+    parked = parked_dir(point)
+    if parked and os.path.isdir(parked):
+        shutil.rmtree(parked, ignore_errors=True)
+
+
+# ---------------------------------------------------------------- parked points
+PARK_FILES = ("checkpoint.h5", "run.h5")
+PARK_META = "parked.json"
+
+
+def parked_dir(point):
+    """Where a stopped point's copy waits for another machine: docs/data/parked/<study>/
+    <point> beside the ledger directory docs/data/<study> (None without a ledger)."""
+    if not LAUNCH.ledger:
+        return None
+    led = os.path.normpath(LAUNCH.ledger)
+    return os.path.join(os.path.dirname(led), "parked", os.path.basename(led), point.name)
+
+
+def _gzip_copy(src, dst):
+    with open(src, "rb") as a, open(dst, "wb") as raw:
+        # mtime 0: the same file gives the same bytes (no spurious change to commit)
+        with gzip.GzipFile(fileobj=raw, mode="wb", compresslevel=6, mtime=0) as b:
+            shutil.copyfileobj(a, b, 1 << 20)
+
+
+def park_point(point, root):
+    """Keep gzip copies of a stopped point's checkpoint and run.h5, with parked.json,
+    in ``parked_dir``; returns that directory, or None (no ledger, no checkpoint)."""
+    src, dst = point.out(root), parked_dir(point)
+    if dst is None or not all(os.path.isfile(os.path.join(src, f)) for f in PARK_FILES):
+        return None
+    from mpigran import ledger
+    try:
+        with open(os.path.join(src, "status.json")) as f:
+            status = json.load(f)
+    except (OSError, ValueError):
+        status = {}
+    text = point.scene_text()
+    meta = {"name": point.name, "scene_hash": ledger.scene_hash(text),
+            "protocol": ledger.protocol(text),
+            "commit": (status.get("provenance") or {}).get("commit"),
+            "step": status.get("step"), "host": socket.gethostname(),
+            "parked": datetime.datetime.now(datetime.timezone.utc).isoformat(
+                timespec="seconds")}
+    tmp = dst + ".tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    for f in PARK_FILES:
+        _gzip_copy(os.path.join(src, f), os.path.join(tmp, f + ".gz"))
+    with open(os.path.join(tmp, PARK_META), "w") as f:
+        json.dump(meta, f, indent=1)
+        f.write("\n")
+    shutil.rmtree(dst, ignore_errors=True)
+    os.rename(tmp, dst)
+    return dst
+
+
+def unpark_point(point, root):
+    """Put a point's parked copy into its run directory when that holds no checkpoint
+    and the copy is of the same scene and protocol, made by this commit. Returns a note
+    for the log (what was done, or why the copy was left alone), or None: no copy."""
+    src = parked_dir(point)
+    out = point.out(root)
+    if src is None or not os.path.isfile(os.path.join(src, PARK_META)) \
+            or os.path.isfile(os.path.join(out, "checkpoint.h5")):
+        return None
+    from mpigran import ledger
+    with open(os.path.join(src, PARK_META)) as f:
+        meta = json.load(f)
+    text = point.scene_text()
+    if (meta.get("scene_hash"), meta.get("protocol")) != (ledger.scene_hash(text),
+                                                         ledger.protocol(text)):
+        return "its parked copy, of another scene or protocol, left alone"
+    here = ledger.git_commit()
+    if meta.get("commit") != here:
+        return (f"its parked copy (commit {meta.get('commit')}) left alone: this is "
+                f"{here}; continue it on its own commit")
+    os.makedirs(out, exist_ok=True)
+    for f in PARK_FILES:
+        tmp = os.path.join(out, f + ".tmp")
+        with gzip.open(os.path.join(src, f + ".gz"), "rb") as a, open(tmp, "wb") as b:
+            shutil.copyfileobj(a, b, 1 << 20)
+        os.replace(tmp, os.path.join(out, f))
+    return (f"from its parked copy (step {meta.get('step')}, parked on {meta.get('host')} "
+            f"at {meta.get('parked')})")
 
 
 def finished(out_dir, done):
@@ -507,11 +603,14 @@ def _run_claimed(point, root, in_process):
         run_in_process(point, root)
         record_point(point, root)
         return point, "in-process", time.monotonic() - t0
+    note = unpark_point(point, root)
     cmd, how = _command(point, root)
+    if note:
+        how += f" {note}" if note.startswith("from") else f" ({note})"
     rc, tail = _attempt(cmd, out)
-    if rc == 0 and how == "continued" and not finished(out, point.done):
+    if rc == 0 and how.startswith("continued") and not finished(out, point.done):
         rc = -1
-    if rc != 0 and how == "continued" and not _stopped(rc) and not _stop.is_set():
+    if rc != 0 and how.startswith("continued") and not _stopped(rc) and not _stop.is_set():
         # a checkpoint of another scene or a damaged one: start the point afresh
         for f in ("checkpoint.h5", "run.h5"):
             try:
@@ -523,7 +622,9 @@ def _run_claimed(point, root, in_process):
         rc, tail = _attempt(cmd, out)
     if _stopped(rc) or (rc != 0 and _stop.is_set()):
         # stopped by SIGTERM after its checkpoint: keep it for the next attempt
-        raise Stopped(f"mpigran run stopped by SIGTERM ({tail})")
+        parked = park_point(point, root) if LAUNCH.park else None
+        raise Stopped(f"mpigran run stopped by SIGTERM ({tail})"
+                      + (f"; parked in {parked}" if parked else ""))
     if rc != 0:
         raise RuntimeError(f"{point.name}: mpigran run exited {rc}: {tail}")
     record_point(point, root)
@@ -626,6 +727,9 @@ def common_args(description, default_out):
                            "exit 0 finished, 143 stopped by SIGTERM, 75 held by another driver")
     mode.add_argument("--report-only", action="store_true",
                       help="only make the report of the finished points")
+    mode.add_argument("--park-stopped", action="store_true",
+                      help="park every unfinished point whose run directory holds a "
+                           "checkpoint (see --park) and exit")
     ap.add_argument("--stale-after", type=float, default=STALE_AFTER, metavar="SECONDS",
                     help="take over a point's lock whose heartbeat is older than this "
                          f"(default {STALE_AFTER:.0f})")
@@ -635,6 +739,10 @@ def common_args(description, default_out):
                          "holds its scene under today's protocol is done, on any machine")
     ap.add_argument("--ledger", metavar="DIR", help="the ledger directory itself "
                                                   "(instead of docs/data/<study>)")
+    ap.add_argument("--park", action="store_true",
+                    help="with a ledger: a point stopped by SIGTERM leaves a gzip copy of "
+                         "its checkpoint and run.h5 in docs/data/parked/<study>/<point>/ "
+                         "(commit it), from which a driver on another machine continues it")
     ap.add_argument("--ranks", type=int, default=1,
                     help="MPI ranks per point (default 1), launched by --launcher")
     ap.add_argument("--launcher", default=None,
@@ -653,7 +761,7 @@ def configure(args):
     if args.ranks < 1:
         raise SystemExit("--ranks must be at least 1")
     if args.point is None and not args.in_process and args.workers * args.ranks > cores \
-            and not (args.list or args.count or args.report_only):
+            and not (args.list or args.count or args.report_only or args.park_stopped):
         print(f"--workers {args.workers} x --ranks {args.ranks} = "
               f"{args.workers * args.ranks} processes exceed the {cores} cores here",
               file=sys.stderr)
@@ -665,6 +773,10 @@ def configure(args):
     LAUNCH.launcher = args.launcher
     LAUNCH.ledger = args.ledger or (os.path.join(LEDGERS, args.study) if args.study
                                     else None)
+    LAUNCH.park = args.park
+    if (args.park or args.park_stopped) and not LAUNCH.ledger:
+        print("--park needs a ledger (--study or --ledger)", file=sys.stderr)
+        raise SystemExit(2)
 
 
 def main_common(args, points):
@@ -684,6 +796,13 @@ def main_common(args, points):
         return 0
     if args.report_only:
         return 0 if make_report(points, args.out, args.report) else 1
+    if args.park_stopped:
+        for p in points:
+            if not point_done(p, args.out):
+                where = park_point(p, args.out)
+                if where:
+                    print(f"{p.name}: parked in {where}")
+        return 0
     if not args.in_process:
         _install_sigterm()
     if args.point is not None:
