@@ -70,6 +70,21 @@ def _summary(root):
         return f.read().replace(str(root), "ROOT")
 
 
+def _term_in_stage_1(proc, log, settle=0.5):
+    """Wait until the run's log.txt shows stage 1 under way, then SIGTERM the driver;
+    returns its output."""
+    deadline = time.time() + 60
+    while time.time() < deadline and proc.poll() is None:
+        if os.path.isfile(log) and "stage 1" in open(log).read():
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.stdout.read()
+    time.sleep(settle)
+    proc.send_signal(signal.SIGTERM)
+    text, _ = proc.communicate(timeout=60)
+    return text
+
+
 def _log_runs(path):
     """driver.log: the attempts, each (header line, [the lines the run wrote])."""
     runs = []
@@ -536,16 +551,7 @@ def test_array_task_checkpoints_on_term_and_requeues(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     p = _tiny_point(0.8)
     out = p.out(str(root))
-    log = os.path.join(out, "log.txt")
-    deadline = time.time() + 60
-    while time.time() < deadline and proc.poll() is None:
-        if os.path.isfile(log) and "stage 1" in open(log).read():
-            break
-        time.sleep(0.2)
-    assert proc.poll() is None, proc.stdout.read()
-    time.sleep(0.5)
-    proc.send_signal(signal.SIGTERM)
-    text, _ = proc.communicate(timeout=60)
+    text = _term_in_stage_1(proc, os.path.join(out, "log.txt"))
     assert proc.returncode == 143, text
     assert calls.read_text().split() == ["requeue", "900_0"]
     assert os.path.isfile(os.path.join(out, "checkpoint.h5"))
@@ -573,16 +579,7 @@ def test_a_parked_point_continues_on_another_machine(tmp_path, monkeypatch):
     proc = subprocess.Popen([sys.executable, DRIVER, *args, "--ledger", str(ledger_dir),
                              "--park", "--out", str(first)], cwd=ROOT, env=_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    log = os.path.join(p.out(str(first)), "log.txt")
-    deadline = time.time() + 60
-    while time.time() < deadline and proc.poll() is None:
-        if os.path.isfile(log) and "stage 1" in open(log).read():
-            break
-        time.sleep(0.2)
-    assert proc.poll() is None, proc.stdout.read()
-    time.sleep(1.0)
-    proc.send_signal(signal.SIGTERM)
-    text, _ = proc.communicate(timeout=60)
+    text = _term_in_stage_1(proc, os.path.join(p.out(str(first)), "log.txt"), settle=1.0)
     assert proc.returncode == 143 and "parked in" in text, text
     parked = tmp_path / "data" / "parked" / "study" / p.name
     assert sorted(os.listdir(parked)) == ["checkpoint.h5.gz", "parked.json", "run.h5.gz"]
