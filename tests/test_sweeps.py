@@ -6,6 +6,7 @@ import importlib.util
 import json
 import multiprocessing
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -586,8 +587,15 @@ def test_a_parked_point_continues_on_another_machine(tmp_path, monkeypatch):
     meta = json.loads((parked / "parked.json").read_text())
     assert meta["step"] > 0 and meta["commit"] == ledger.git_commit()
     assert meta["scene_hash"] == ledger.scene_hash(p.scene_text())
-    # a copy made by another commit is not continued here
+    # --park-stopped makes the same copy from the stopped run directory, running nothing
+    shutil.rmtree(parked)
+    again = _driver(*args, "--ledger", str(ledger_dir), "--out", str(first), "--park-stopped")
+    assert again.returncode == 0 and "parked in" in again.stdout, again.stdout + again.stderr
+    assert json.loads((parked / "parked.json").read_text())["step"] == meta["step"]
+    # a run directory whose own checkpoint is as far on keeps it
     monkeypatch.setattr(LIB.LAUNCH, "ledger", str(ledger_dir))
+    assert LIB.unpark_point(p, str(first)) is None
+    # a copy made by another commit is not continued here
     other = dict(meta, commit="0" * 40)
     (parked / "parked.json").write_text(json.dumps(other))
     note = LIB.unpark_point(p, str(tmp_path / "elsewhere"))

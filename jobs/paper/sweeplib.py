@@ -135,6 +135,7 @@ def point_done(point, root):
     """Finished: in the ledger (any machine, any earlier session), or in its run
     directory here (then its ledger file is written if it is missing)."""
     if in_ledger(point):
+        _drop_parked(point)      # finished elsewhere: its parked copy is spent
         return True
     if finished(point.out(root), point.done):
         record_point(point, root)
@@ -150,9 +151,7 @@ def record_point(point, root):
     from mpigran import ledger
     study = os.path.basename(os.path.normpath(LAUNCH.ledger))
     ledger.write_point(point.ledger_file(LAUNCH.ledger), ledger.record(point.out(root), study))
-    parked = parked_dir(point)
-    if parked and os.path.isdir(parked):
-        shutil.rmtree(parked, ignore_errors=True)
+    _drop_parked(point)
 
 
 # ---------------------------------------------------------------- parked points
@@ -167,6 +166,20 @@ def parked_dir(point):
         return None
     led = os.path.normpath(LAUNCH.ledger)
     return os.path.join(os.path.dirname(led), "parked", os.path.basename(led), point.name)
+
+
+def _drop_parked(point):
+    parked = parked_dir(point)
+    if parked and os.path.isdir(parked):
+        shutil.rmtree(parked, ignore_errors=True)
+
+
+def _status_step(out):
+    try:
+        with open(os.path.join(out, "status.json")) as f:
+            return json.load(f).get("step")
+    except (OSError, ValueError):
+        return None
 
 
 def _gzip_copy(src, dst):
@@ -188,6 +201,9 @@ def park_point(point, root):
             status = json.load(f)
     except (OSError, ValueError):
         status = {}
+    if status.get("step") is None:
+        # a copy whose progress is unknown could never be weighed against another
+        return None
     text = point.scene_text()
     meta = {"name": point.name, "scene_hash": ledger.scene_hash(text),
             "protocol": ledger.protocol(text),
@@ -210,16 +226,20 @@ def park_point(point, root):
 
 def unpark_point(point, root):
     """Put a point's parked copy into its run directory when that holds no checkpoint
-    and the copy is of the same scene and protocol, made by this commit. Returns a note
-    for the log (what was done, or why the copy was left alone), or None: no copy."""
+    as far on, and the copy is of the same scene and protocol, made by this commit.
+    Returns a note for the log (what was done, or why the copy was left alone), or
+    None: no copy, or the directory's own checkpoint is at least as far on."""
     src = parked_dir(point)
     out = point.out(root)
-    if src is None or not os.path.isfile(os.path.join(src, PARK_META)) \
-            or os.path.isfile(os.path.join(out, "checkpoint.h5")):
+    if src is None or not os.path.isfile(os.path.join(src, PARK_META)):
         return None
     from mpigran import ledger
     with open(os.path.join(src, PARK_META)) as f:
         meta = json.load(f)
+    if os.path.isfile(os.path.join(out, "checkpoint.h5")):
+        here_step = _status_step(out)
+        if here_step is None or meta.get("step") is None or here_step >= meta["step"]:
+            return None
     text = point.scene_text()
     if (meta.get("scene_hash"), meta.get("protocol")) != (ledger.scene_hash(text),
                                                          ledger.protocol(text)):
