@@ -244,7 +244,9 @@ def unpark_point(point, root):
     if (meta.get("scene_hash"), meta.get("protocol")) != (ledger.scene_hash(text),
                                                          ledger.protocol(text)):
         return "its parked copy, of another scene or protocol, left alone"
-    here = ledger.git_commit()
+    # the commit of the mpigran that will run it (``provenance``: also an older tree's,
+    # driven by this driver)
+    here = ledger.provenance()["commit"]
     if meta.get("commit") != here:
         return (f"its parked copy (commit {meta.get('commit')}) left alone: this is "
                 f"{here}; continue it on its own commit")
