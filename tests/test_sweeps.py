@@ -571,6 +571,8 @@ def test_a_parked_point_continues_on_another_machine(tmp_path, monkeypatch):
     driver's is left alone."""
     from dataclasses import replace
     from mpigran import ledger
+    if (ledger.git_commit() or "+dirty").endswith("+dirty"):
+        pytest.skip("a parked point continues only on a clean, known commit of mpigran")
     ledger_dir = tmp_path / "data" / "study"
     slow = ["stages.1.ke_threshold=1e-40", "stages.1.max_steps=1500000"]
     sets = [a for o in slow for a in ("--set", o)]
@@ -592,9 +594,21 @@ def test_a_parked_point_continues_on_another_machine(tmp_path, monkeypatch):
     again = _driver(*args, "--ledger", str(ledger_dir), "--out", str(first), "--park-stopped")
     assert again.returncode == 0 and "parked in" in again.stdout, again.stdout + again.stderr
     assert json.loads((parked / "parked.json").read_text())["step"] == meta["step"]
-    # a run directory whose own checkpoint is as far on keeps it
+    # ... but not while another driver holds the point
+    lock = _write_lock(p.out(str(first)), host=socket.gethostname(), pid=os.getpid())
+    held = _driver(*args, "--ledger", str(ledger_dir), "--out", str(first), "--park-stopped")
+    assert held.returncode == 0 and LIB.HELD in held.stdout and "parked in" not in held.stdout
+    os.unlink(lock)
+    # a run directory whose own checkpoint is as far on keeps it, and a copy further on
+    # than the directory's checkpoint is never replaced by it
     monkeypatch.setattr(LIB.LAUNCH, "ledger", str(ledger_dir))
     assert LIB.unpark_point(p, str(first)) is None
+    ahead = dict(meta, step=meta["step"] + 10 ** 9)
+    (parked / "parked.json").write_text(json.dumps(ahead))
+    assert LIB.park_point(p, str(first)) is None
+    assert json.loads((parked / "parked.json").read_text()) == ahead
+    (parked / "parked.json").write_text(json.dumps(meta))
+    assert not LIB._same_code(meta["commit"] + "+dirty", meta["commit"] + "+dirty")
     # a copy made by another commit is not continued here
     other = dict(meta, commit="0" * 40)
     (parked / "parked.json").write_text(json.dumps(other))

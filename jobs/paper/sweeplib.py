@@ -27,10 +27,11 @@ back a lock taken over meanwhile.
 A point longer than a machine's stay (``--park``, with a ledger): when SIGTERM stops it,
 its checkpoint and run.h5 are kept gzipped in ``docs/data/parked/<study>/<point>/`` with
 ``parked.json`` (scene hash, protocol, the run's commit, step, host, date), to be
-committed; a driver elsewhere whose run directory has no checkpoint of the point starts
-from that copy when the scene, the protocol and its own commit are the run's (a
-continuation on another commit would mix two codes' bits), and the copy is deleted when
-the point's ledger file is written. ``--park-stopped`` parks the points already stopped.
+committed; a driver elsewhere whose run directory has no checkpoint of the point as far
+on starts from that copy when the scene, the protocol and the mpigran package (its git
+tree) are the run's (a continuation on other code would mix two codes' bits), and the
+copy is deleted when the point's ledger file is written; a copy is only replaced by one
+further on. ``--park-stopped`` parks the points already stopped (under their locks).
 """
 from __future__ import annotations
 
@@ -47,6 +48,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import uuid
@@ -174,12 +176,42 @@ def _drop_parked(point):
         shutil.rmtree(parked, ignore_errors=True)
 
 
-def _status_step(out):
+def _checkpoint_step(out):
+    """The step of a run directory's checkpoint (from the file itself), or None."""
+    path = os.path.join(out, "checkpoint.h5")
+    if not os.path.isfile(path):
+        return None
+    from mpigran.io import read_checkpoint_attrs
     try:
-        with open(os.path.join(out, "status.json")) as f:
-            return json.load(f).get("step")
+        return int(read_checkpoint_attrs(path)["step"])
+    except Exception:  # noqa: BLE001 - a damaged or foreign file has no step
+        return None
+
+
+def _read_meta(dirpath):
+    try:
+        with open(os.path.join(dirpath, PARK_META)) as f:
+            meta = json.load(f)
+        return meta if isinstance(meta, dict) else None
     except (OSError, ValueError):
         return None
+
+
+def _same_code(a, b):
+    """Whether two commits hold the same mpigran package (its git tree), so that a run
+    begun on one continues bit for bit on the other. A commit unknown or with local
+    changes (``+dirty``) never matches."""
+    if not a or not b or a.endswith("+dirty") or b.endswith("+dirty"):
+        return False
+    if a == b:
+        return True
+    try:
+        trees = [subprocess.run(["git", "-C", REPO, "rev-parse", f"{c}:mpigran"],
+                                capture_output=True, text=True, timeout=10)
+                 for c in (a, b)]
+    except (OSError, subprocess.SubprocessError):
+        return False
+    return all(t.returncode == 0 for t in trees) and trees[0].stdout == trees[1].stdout
 
 
 def _gzip_copy(src, dst):
@@ -189,57 +221,76 @@ def _gzip_copy(src, dst):
             shutil.copyfileobj(a, b, 1 << 20)
 
 
+def _swap_in(tmp, dst):
+    """Replace directory dst by tmp; a reader sees the old copy or the new, whole."""
+    old = None
+    if os.path.isdir(dst):
+        old = f"{dst}.old-{uuid.uuid4().hex[:8]}"
+        os.rename(dst, old)
+    os.rename(tmp, dst)
+    if old:
+        shutil.rmtree(old, ignore_errors=True)
+
+
 def park_point(point, root):
     """Keep gzip copies of a stopped point's checkpoint and run.h5, with parked.json,
-    in ``parked_dir``; returns that directory, or None (no ledger, no checkpoint)."""
+    in ``parked_dir``; returns that directory, or None: no ledger, no stopped run with a
+    checkpoint here, or a copy of the same scene already as far on (a point begun
+    afresh never replaces the copy of a longer run)."""
     src, dst = point.out(root), parked_dir(point)
     if dst is None or not all(os.path.isfile(os.path.join(src, f)) for f in PARK_FILES):
         return None
-    from mpigran import ledger
     try:
         with open(os.path.join(src, "status.json")) as f:
             status = json.load(f)
     except (OSError, ValueError):
-        status = {}
-    if status.get("step") is None:
-        # a copy whose progress is unknown could never be weighed against another
         return None
+    step = _checkpoint_step(src)
+    if status.get("state") != "stopped" or step is None:
+        return None
+    from mpigran import ledger
     text = point.scene_text()
     meta = {"name": point.name, "scene_hash": ledger.scene_hash(text),
             "protocol": ledger.protocol(text),
             "commit": (status.get("provenance") or {}).get("commit"),
-            "step": status.get("step"), "host": socket.gethostname(),
+            "step": step, "host": socket.gethostname(),
             "parked": datetime.datetime.now(datetime.timezone.utc).isoformat(
                 timespec="seconds")}
-    tmp = dst + ".tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
-    os.makedirs(tmp)
-    for f in PARK_FILES:
-        _gzip_copy(os.path.join(src, f), os.path.join(tmp, f + ".gz"))
-    with open(os.path.join(tmp, PARK_META), "w") as f:
-        json.dump(meta, f, indent=1)
-        f.write("\n")
-    shutil.rmtree(dst, ignore_errors=True)
-    os.rename(tmp, dst)
+    have = _read_meta(dst)
+    if (have and (have.get("scene_hash"), have.get("protocol"))
+            == (meta["scene_hash"], meta["protocol"])
+            and isinstance(have.get("step"), int) and have["step"] >= step):
+        return None
+    os.makedirs(os.path.dirname(dst), exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=f".{point.name}.", dir=os.path.dirname(dst))
+    try:
+        for f in PARK_FILES:
+            _gzip_copy(os.path.join(src, f), os.path.join(tmp, f + ".gz"))
+        with open(os.path.join(tmp, PARK_META), "w") as f:
+            json.dump(meta, f, indent=1)
+            f.write("\n")
+        _swap_in(tmp, dst)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return dst
 
 
 def unpark_point(point, root):
     """Put a point's parked copy into its run directory when that holds no checkpoint
-    as far on, and the copy is of the same scene and protocol, made by this commit.
-    Returns a note for the log (what was done, or why the copy was left alone), or
-    None: no copy, or the directory's own checkpoint is at least as far on."""
+    as far on, and the copy is of the same scene and protocol, made by the same mpigran
+    code. Returns a note for the log (what was done, or why the copy was left alone),
+    or None: no copy, or the directory's own checkpoint is at least as far on."""
     src = parked_dir(point)
     out = point.out(root)
-    if src is None or not os.path.isfile(os.path.join(src, PARK_META)):
+    if src is None or not os.path.isdir(src):
+        return None
+    meta = _read_meta(src)
+    if meta is None or not isinstance(meta.get("step"), int):
+        return "its parked copy, unreadable, left alone"
+    here_step = _checkpoint_step(out)
+    if here_step is not None and here_step >= meta["step"]:
         return None
     from mpigran import ledger
-    with open(os.path.join(src, PARK_META)) as f:
-        meta = json.load(f)
-    if os.path.isfile(os.path.join(out, "checkpoint.h5")):
-        here_step = _status_step(out)
-        if here_step is None or meta.get("step") is None or here_step >= meta["step"]:
-            return None
     text = point.scene_text()
     if (meta.get("scene_hash"), meta.get("protocol")) != (ledger.scene_hash(text),
                                                          ledger.protocol(text)):
@@ -247,16 +298,27 @@ def unpark_point(point, root):
     # the commit of the mpigran that will run it (``provenance``: also an older tree's,
     # driven by this driver)
     here = ledger.provenance()["commit"]
-    if meta.get("commit") != here:
+    if not _same_code(meta.get("commit"), here):
         return (f"its parked copy (commit {meta.get('commit')}) left alone: this is "
-                f"{here}; continue it on its own commit")
+                f"{here}, other code; continue it on its own commit")
     os.makedirs(out, exist_ok=True)
-    for f in PARK_FILES:
-        tmp = os.path.join(out, f + ".tmp")
-        with gzip.open(os.path.join(src, f + ".gz"), "rb") as a, open(tmp, "wb") as b:
-            shutil.copyfileobj(a, b, 1 << 20)
-        os.replace(tmp, os.path.join(out, f))
-    return (f"from its parked copy (step {meta.get('step')}, parked on {meta.get('host')} "
+    tmps = []
+    try:
+        # both files whole before either replaces the directory's own
+        for f in PARK_FILES:
+            tmp = os.path.join(out, f"{f}.parked-{uuid.uuid4().hex[:8]}")
+            tmps.append(tmp)
+            with gzip.open(os.path.join(src, f + ".gz"), "rb") as a, open(tmp, "wb") as b:
+                shutil.copyfileobj(a, b, 1 << 20)
+        for f, tmp in zip(PARK_FILES, tmps):
+            os.replace(tmp, os.path.join(out, f))
+    except (OSError, EOFError, gzip.BadGzipFile) as e:
+        return f"its parked copy, unreadable ({e}), left alone"
+    finally:
+        for tmp in tmps:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    return (f"from its parked copy (step {meta['step']}, parked on {meta.get('host')} "
             f"at {meta.get('parked')})")
 
 
@@ -644,7 +706,12 @@ def _run_claimed(point, root, in_process):
         rc, tail = _attempt(cmd, out)
     if _stopped(rc) or (rc != 0 and _stop.is_set()):
         # stopped by SIGTERM after its checkpoint: keep it for the next attempt
-        parked = park_point(point, root) if LAUNCH.park else None
+        parked = None
+        if LAUNCH.park:
+            try:
+                parked = park_point(point, root)
+            except OSError as e:
+                tail += f"; parking failed: {e}"
         raise Stopped(f"mpigran run stopped by SIGTERM ({tail})"
                       + (f"; parked in {parked}" if parked else ""))
     if rc != 0:
@@ -820,10 +887,19 @@ def main_common(args, points):
         return 0 if make_report(points, args.out, args.report) else 1
     if args.park_stopped:
         for p in points:
-            if not point_done(p, args.out):
+            out = p.out(args.out)
+            if point_done(p, args.out) or not os.path.isdir(out):
+                continue
+            token, _ = claim(out, args.stale_after)
+            if token is None:
+                print(f"{p.name}: {HELD}")
+                continue
+            try:
                 where = park_point(p, args.out)
-                if where:
-                    print(f"{p.name}: parked in {where}")
+            finally:
+                release(out, token)
+            if where:
+                print(f"{p.name}: parked in {where}")
         return 0
     if not args.in_process:
         _install_sigterm()
