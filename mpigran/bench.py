@@ -35,12 +35,19 @@ def bench(scene, steps, warmup=50):
     stage.start(sim, sim.prog)
     e = sim.engine
     e.advance(warmup)           # compiles (or loads) every kernel of a step
-    # and of both kinds of rebuild (the one that reorders the rows comes every
-    # SORT_EVERY builds: on a fresh cache it would otherwise compile inside the timing)
+    # and a rebuild of each kind: a master build that reorders the rows (every
+    # SORT_EVERY master builds; on several ranks with the migration, the ghosts and the
+    # carry by row maps), then a working build; then every kernel a run can call,
+    # loaded from numba's cache (``warm``: a migration's kernels are only reached when a
+    # grain leaves). Without the master build the warm-up's rebuilds were working ones,
+    # and the first master build of the timed steps loaded its kernels and reordered:
+    # 41 ms against 11 for the next, at c316 on two ranks (``scaling/rebuild_profile.py``)
     from .engine import SORT_EVERY
+    from .warm import warm
     e._unsorted = SORT_EVERY - 1
+    e.rebuild(master=True)
     e.rebuild()
-    e.rebuild()
+    warm()
     e.advance(1)
     w.barrier()
     r0, m0 = e.rebuilds, e.master_builds
@@ -48,15 +55,20 @@ def bench(scene, steps, warmup=50):
     if e.domain is not None:
         for k in e.domain.timers:
             e.domain.timers[k] = 0.0 if k != "steps" else 0
+    from .kernels import loaded_variants
+    v0 = loaded_variants()
     t0 = time.perf_counter()
     e.advance(steps)
     w.barrier()
     mine = time.perf_counter() - t0
+    loaded = w.max(loaded_variants() - v0)
     dt = w.max(mine)
     out = {"grains": sim.n_grains, "ranks": w.size, "steps": steps, "seconds": dt,
            "particle_steps_per_s": sim.n_grains * steps / dt,
            "rebuilds": e.rebuilds - r0, "frictional": e.frictional, "dt": e.dt,
-           "scene": scene.name}
+           "scene": scene.name,
+           # kernels compiled or loaded inside the timed steps (0: the warm-up had them)
+           "kernels_loaded_in_timing": int(loaded)}
     out["length"] = e.L
     out["height"] = e.walls.h
     out["rmax"] = float(e.prm[K.P_CELL] - e.skin) / 2.0

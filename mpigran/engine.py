@@ -190,13 +190,14 @@ class Engine:
             return 0.0, self.L, True
         return self.domain.cell_range()
 
-    def rebuild(self, history=None, from_refs=False, moved2=None):
+    def rebuild(self, history=None, from_refs=False, moved2=None, master=False):
         """New neighbour lists from the current positions, or, with ``from_refs``, from
         the reference positions of the last build (a restart rebuilds exactly the list
         the interrupted run had). ``moved2``: the largest squared displacement of any
         grain (on any rank) since the last build, when the caller has it from the step's
         extremes (``rebuild_needed``'s); the far-jump check then needs no pass over the
-        grains and no collective."""
+        grains and no collective. ``master``: a master build even where the master list
+        would still do (``bench``'s warm-up)."""
         g, w = self.grains, self.walls
         carry = None
         will_sort = self._unsorted + 1 >= SORT_EVERY
@@ -204,7 +205,8 @@ class Engine:
         # working list can need (the pair displacement bound since the master's build
         # within the skins' difference)
         working = False
-        if self.master_skin is not None and not from_refs and self.mpa is not None:
+        if (self.master_skin is not None and not from_refs and self.mpa is not None
+                and not master):
             assert self._mref.shape[0] == g.n_own     # no row moves between master builds
             ext = displacement_extremes(g.G, g.C, self._mref, g.n_own, self.L)
             if self.domain is not None:
