@@ -9,6 +9,7 @@ efficiency two perfectly independent halves would get. The same for LAMMPS on th
 state (`../shared/bench/bench.sh --data`). Rounds alternate alone / together.
 
     python scaling/corun.py --state c316 --rounds 3
+    python scaling/corun.py --state c316 --tile 10 --rounds 3     # 10^6 grains, mpigran only
 
 Prints, per code, the speeds alone and together (median of the rounds, M particle-steps
 per second) and their ratio. Pinning uses ``taskset`` (util-linux) when it is on PATH.
@@ -50,10 +51,15 @@ def main():
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--mu", type=float, default=0.5)
     ap.add_argument("--no-lammps", action="store_true")
+    ap.add_argument("--tile", type=int, default=1,
+                    help="the state tiled k times in x (mpigran only: LAMMPS is not run)")
     a = ap.parse_args()
     steps = a.steps or STEPS[a.state]
-    codes = {"mpigran": (mpigran_cmd(a.state, 1, steps, a.mu, False), parse_mpigran, None)}
-    if not a.no_lammps:
+    cmd = mpigran_cmd(a.state, 1, steps, a.mu, False)
+    if a.tile > 1:
+        cmd += ["--set", f"init.tile_x={a.tile}"]
+    codes = {"mpigran": (cmd, parse_mpigran, None)}
+    if not a.no_lammps and a.tile == 1:
         data = unpack_state(a.state, tempfile.mkdtemp())
         cmd, env = lammps_cmd(data, 1, steps, a.mu)
         # OpenMPI binds a one-rank job to core 0 by default: both copies would share it
@@ -65,7 +71,7 @@ def main():
             res[name]["alone"].append(parse(_run([_pinned(cmd, 0)], env)[0]))
             both = _run([_pinned(cmd, 0), _pinned(cmd, 1)], env)
             res[name]["together"].append(statistics.mean(parse(o) for o in both))
-    print(f"{a.state}, {steps} steps, one rank, {a.rounds} rounds "
+    print(f"{a.state}{f' x{a.tile}' if a.tile > 1 else ''}, {steps} steps, one rank, {a.rounds} rounds "
           "(median, M particle-steps/s):")
     for name, d in res.items():
         alone = statistics.median(d["alone"]) / 1e6

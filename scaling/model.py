@@ -31,6 +31,9 @@ predicted efficiency E = t_g N / (P T) of square boxes (h = l) for 10^6..10^8 gr
 
     python scaling/strong.py --states c100 c316 --ranks 1 2 --json docs/strong.json
     python scaling/model.py docs/strong.json --out docs/model.md
+
+Several runs of a state and rank count in the input (repeated strong.py runs' JSON lists
+put together): each is represented by its run of median speed.
 """
 import argparse
 import json
@@ -79,10 +82,14 @@ def efficiency(p, n, length, rho, hw, prm, gw=None):
 
 def fit(results, large, small):
     def pick(state, ranks):
-        for r in results:
-            if r["state"] == state and r["ranks"] == ranks and r.get("tile", 1) == 1:
-                return r
-        sys.exit(f"no {state} result on {ranks} rank(s) in the input")
+        # several runs of one state and rank count (JSON files of repeated strong.py
+        # runs put together): the run of the median speed, a noisy host's odd minute
+        # left out
+        runs = sorted((r for r in results if r["state"] == state and r["ranks"] == ranks
+                       and r.get("tile", 1) == 1), key=lambda r: r["particle_steps_per_s"])
+        if not runs:
+            sys.exit(f"no {state} result on {ranks} rank(s) in the input")
+        return runs[(len(runs) - 1) // 2]
     one, two, small2 = pick(large, 1), pick(large, 2), pick(small, 2)
     us2 = two["us_per_step"]
     total2 = 1e6 * two["seconds"] / two["steps"]
@@ -104,25 +111,33 @@ def fit(results, large, small):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("strong_json", help="output of scaling/strong.py --json")
+    ap.add_argument("strong_json", nargs="+",
+                    help="output of scaling/strong.py --json (several files: their runs together)")
     ap.add_argument("--large", default="c316")
     ap.add_argument("--small", default="c100")
     ap.add_argument("--paper-rmax", type=float, default=0.9,
                     help="largest radius of the paper's grains (the default Gaussian cut)")
     ap.add_argument("--out")
     a = ap.parse_args()
-    with open(a.strong_json) as f:
-        results = json.load(f)
+    results = []
+    for path in a.strong_json:
+        with open(path) as f:
+            results += json.load(f)
     prm = fit(results, a.large, a.small)
     lines = [f"Fitted: t_g = {prm['t_g'] * 1e3:.1f} ns per owned grain-step, a = "
              f"{prm['a']:.3f}, b = {prm['b']:.3f}, t_h = {prm['t_h'] * 1e3:.1f} ns per ghost-step, t_s = "
              f"{prm['t_s']:.1f} µs per step, t_r = {prm['t_r']:g} µs (assumed), "
              f"rho = {prm['rho']:.3f} grains per unit area.\n"]
     # one-rank rates by state and tiling (strong.py names a tiled state like its source)
-    base = {(r["state"], r.get("tile", 1)): r["particle_steps_per_s"]
-            for r in results if r["ranks"] == 1}
-    rows = []
+    groups = {}
     for r in results:
+        groups.setdefault((r["state"], r.get("tile", 1), r["ranks"]), []).append(r)
+    med = [sorted(g, key=lambda r: r["particle_steps_per_s"])[(len(g) - 1) // 2]
+           for g in groups.values()]
+    base = {(r["state"], r.get("tile", 1)): r["particle_steps_per_s"]
+            for r in med if r["ranks"] == 1}
+    rows = []
+    for r in med:
         key = (r["state"], r.get("tile", 1))
         if r["ranks"] < 2 or key not in base:
             continue
@@ -136,6 +151,15 @@ def main():
     lines.append("Measured against the model:\n")
     lines.append(md_table(["state", "grains", "ranks", "measured efficiency", "model"],
                           rows))
+    # a < 0 is a half-size strip running from cache better than the whole state on one
+    # rank (the fit's two-rank point holds half the grains its t_g was measured on); a
+    # projected strip of 10^5 grains holds as many as that one-rank run, so the
+    # projections take no such gain
+    if prm["a"] < 0.0:
+        lines.append(f"\nProjections with a = 0 (the fitted {prm['a']:.3f} is the locality "
+                     "a half-size strip gains, which strips of the one-rank state's size "
+                     "do not).")
+        prm = {**prm, "a": 0.0}
     for label, rmax in ((f"Paper's radii (largest {a.paper_rmax:g})", a.paper_rmax),
                         (f"Bench states' radii (largest {prm['bench_rmax']:.2g})",
                          prm["bench_rmax"])):
