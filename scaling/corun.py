@@ -71,7 +71,8 @@ def main():
             res[name]["alone"].append(parse(_run([_pinned(cmd, 0)], env)[0]))
             both = _run([_pinned(cmd, 0), _pinned(cmd, 1)], env)
             res[name]["together"].append(statistics.mean(parse(o) for o in both))
-    print(f"{a.state}{f' x{a.tile}' if a.tile > 1 else ''}, {steps} steps, one rank, {a.rounds} rounds "
+    name = a.state + (f" x{a.tile}" if a.tile > 1 else "")
+    print(f"{name}, {steps} steps, one rank, {a.rounds} rounds "
           "(median, M particle-steps/s):")
     for name, d in res.items():
         alone = statistics.median(d["alone"]) / 1e6

@@ -112,7 +112,8 @@ def fit(results, large, small):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("strong_json", nargs="+",
-                    help="output of scaling/strong.py --json (several files: their runs together)")
+                    help="output of scaling/strong.py --json (several files: their runs "
+                         "together)")
     ap.add_argument("--large", default="c316")
     ap.add_argument("--small", default="c100")
     ap.add_argument("--paper-rmax", type=float, default=0.9,
