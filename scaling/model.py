@@ -109,6 +109,14 @@ def fit(results, large, small):
             "skin": one["skin"], "bench_rmax": one["rmax"]}
 
 
+def projection(prm):
+    """The fitted parameters as projections use them. a < 0 is a half-size strip
+    running from cache better than the whole state on one rank (the fit's two-rank point
+    holds half the grains its t_g was measured on); a projected strip of ~10^5 grains
+    holds as many as that one-rank run, so the projections take no such gain."""
+    return {**prm, "a": max(prm.get("a", 0.0), 0.0)}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("strong_json", nargs="+",
@@ -152,15 +160,11 @@ def main():
     lines.append("Measured against the model:\n")
     lines.append(md_table(["state", "grains", "ranks", "measured efficiency", "model"],
                           rows))
-    # a < 0 is a half-size strip running from cache better than the whole state on one
-    # rank (the fit's two-rank point holds half the grains its t_g was measured on); a
-    # projected strip of 10^5 grains holds as many as that one-rank run, so the
-    # projections take no such gain
     if prm["a"] < 0.0:
         lines.append(f"\nProjections with a = 0 (the fitted {prm['a']:.3f} is the locality "
                      "a half-size strip gains, which strips of the one-rank state's size "
                      "do not).")
-        prm = {**prm, "a": 0.0}
+    prm = projection(prm)
     for label, rmax in ((f"Paper's radii (largest {a.paper_rmax:g})", a.paper_rmax),
                         (f"Bench states' radii (largest {prm['bench_rmax']:.2g})",
                          prm["bench_rmax"])):

@@ -92,7 +92,7 @@ def main():
                        "steps (slowest)", "steps near the jump", "wall s (median)",
                        "wall s (slowest)", "M grain-steps/s (median)", "CPU"], rows)]
     with open(a.strong) as f:
-        prm = model.fit(json.load(f), "c316", "c100")
+        prm = model.projection(model.fit(json.load(f), "c316", "c100"))
     hw = model.halo(PAPER_RMAX, prm["skin"])
     # the static runs' own rate at the largest size measured on several ranks
     multi = [d for d in pts if d["ranks"] > 1] or pts
