@@ -21,10 +21,12 @@ import math
 import os
 import statistics
 import sys
+import tomllib
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import md_table, write  # noqa: E402
 import model  # noqa: E402
+from mpigran.scene import stage_default  # noqa: E402
 
 # the paper's grains (SPEC §7): radius mean 0.5, Gaussian sigma 0.25 cut to [0.1, 0.9]
 PAPER_RMAX = 0.9
@@ -44,8 +46,24 @@ def load(ledger):
 
 
 def z_step(d):
-    r = d["results"].get("2_step_strain") or d["results"].get("1_relax") or {}
-    return r.get("Z", float("nan"))
+    """Z of the rigid network after the step strain, as ``mpigran report`` reads a jump
+    (``analysis.tables``' Z_rigid): the step's Z where the packing carries a confining
+    stress (both walls' mean N) of at least the step strain's drift_floor x k_n, else 0.
+    A loose packing can keep contacts of vanishing overlap through the step (192x192
+    frictionless at 0.85: Z 3.2 at N 2e-13); read by its raw Z it would pass for a point
+    at the jump, and the slow jammed points beside it would be left out. Without a step
+    strain, Z at the end of relax."""
+    ss = d["results"].get("2_step_strain")
+    if not ss:
+        return (d["results"].get("1_relax") or {}).get("Z", float("nan"))
+    scene = tomllib.loads(d["scene"])
+    kn = float(scene.get("contact", {}).get("kn", 1.0))
+    floor = next((st.get("drift_floor") for st in scene.get("stages", [])
+                  if st.get("type") == "step_strain"), None)
+    if floor is None:
+        floor = stage_default("step_strain", "drift_floor")
+    n = 0.5 * (ss.get("N", float("nan")) + ss.get("N_bottom", ss.get("N", float("nan"))))
+    return ss.get("Z", float("nan")) if n >= float(floor) * kn else 0.0
 
 
 def near_jump(points):
