@@ -26,7 +26,7 @@ import tomllib
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import md_table, write  # noqa: E402
 import model  # noqa: E402
-from mpigran.scene import stage_default  # noqa: E402
+from mpigran.analysis.tables import z_rigid  # noqa: E402
 
 # the paper's grains (SPEC §7): radius mean 0.5, Gaussian sigma 0.25 cut to [0.1, 0.9]
 PAPER_RMAX = 0.9
@@ -53,17 +53,14 @@ def z_step(d):
     frictionless at 0.85: Z 3.2 at N 2e-13); read by its raw Z it would pass for a point
     at the jump, and the slow jammed points beside it would be left out. Without a step
     strain, Z at the end of relax."""
-    ss = d["results"].get("2_step_strain")
-    if not ss:
+    hits = [(int(k.partition("_")[0]), v) for k, v in d["results"].items()
+            if k.partition("_")[2] == "step_strain" and k.partition("_")[0].isdigit()]
+    if not hits:
         return (d["results"].get("1_relax") or {}).get("Z", float("nan"))
     scene = tomllib.loads(d["scene"])
-    kn = float(scene.get("contact", {}).get("kn", 1.0))
-    floor = next((st.get("drift_floor") for st in scene.get("stages", [])
-                  if st.get("type") == "step_strain"), None)
-    if floor is None:
-        floor = stage_default("step_strain", "drift_floor")
-    n = 0.5 * (ss.get("N", float("nan")) + ss.get("N_bottom", ss.get("N", float("nan"))))
-    return ss.get("Z", float("nan")) if n >= float(floor) * kn else 0.0
+    index, step = hits[-1]
+    stages = scene.get("stages", [])
+    return z_rigid(scene, stages[index] if index < len(stages) else {}, step)
 
 
 def near_jump(points):

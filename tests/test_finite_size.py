@@ -178,3 +178,31 @@ def test_the_stress_floor_scales_with_the_stiffness(tmp_path):
     rows = {r["nu"]: r for r in static_table(load_runs([tmp_path]))}
     assert rows[0.85]["Z_rigid"] == 0.0 and rows[0.86]["Z_rigid"] == 3.5
     assert rows[0.87]["Z_rigid"] == 0.0
+
+
+def test_time_to_solution_reads_the_jump_as_the_report_does(tmp_path):
+    """scaling/time_to_solution.py picks the points near the jump by the same Z_rigid as
+    ``mpigran report``: a point of contacts at vanishing stress counts as loose there
+    too, and the floor follows k_n and the stage's drift_floor."""
+    import importlib.util
+    import json
+    import sys
+    from pathlib import Path
+    from mpigran.analysis.loading import load_runs
+    from mpigran.analysis.tables import static_table
+    _ledger_point(tmp_path, 0.85, 3.5, 1e-3, kn=1e4)
+    _ledger_point(tmp_path, 0.86, 3.5, 1e-3, kn=1.0)
+    _ledger_point(tmp_path, 0.87, 3.5, 1e-3, kn=1.0, floor=1e-2)
+    _ledger_point(tmp_path, 0.88, 3.2, 4e-13)
+    scaling = Path(__file__).resolve().parents[1] / "scaling"
+    sys.path.insert(0, str(scaling))
+    try:
+        spec = importlib.util.spec_from_file_location("tts", scaling / "time_to_solution.py")
+        tts = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(tts)
+    finally:
+        sys.path.remove(str(scaling))
+    rows = {r["nu"]: r["Z_rigid"] for r in static_table(load_runs([tmp_path]))}
+    read = {json.loads(p.read_text())["results"]["2_step_strain"]["nu"]:
+            tts.z_step(json.loads(p.read_text())) for p in tmp_path.glob("*.json")}
+    assert read == rows == {0.85: 0.0, 0.86: 3.5, 0.87: 0.0, 0.88: 0.0}

@@ -16,7 +16,7 @@ Z_VARIANTS = {
 }
 
 
-def stress_floor(run, index):
+def stress_floor(scene, stage):
     """The confining stress below which a held packing carries no stress the static
     protocol resolves: the step strain's ``drift_floor`` x k_n (1e-6 k_n by default),
     the scale its end rule already treats as ~0 (protocols.StepStrain).
@@ -28,10 +28,21 @@ def stress_floor(run, index):
     (N ~ 3.5e-4 at 0.0025 above the 96x96 jump, ~0.14 k_n per unit nu) the floor is
     reached within ~1e-5 of nu_c: it moves no jump reading by more than 1% of the 0.0025
     grid step."""
-    st = run.stage(index) if index is not None else {}
-    kn = float(run.scene.get("contact", {}).get("kn", 1.0))
-    floor = st.get("drift_floor", stage_default("step_strain", "drift_floor"))
+    kn = float(scene.get("contact", {}).get("kn", 1.0))
+    floor = (stage or {}).get("drift_floor", stage_default("step_strain", "drift_floor"))
     return float(floor) * kn
+
+
+def z_rigid(scene, stage, step):
+    """Z_rigid of a step strain's result ``step`` (its attrs) under ``stage`` of
+    ``scene``: the step's Z where the mean of both walls' N reaches ``stress_floor``,
+    else 0; the step's Z as it is (nan included) where Z or N is not finite."""
+    z = float(step.get("Z", np.nan))
+    walls = [float(step[k]) for k in ("N", "N_bottom")
+             if k in step and np.isfinite(float(step[k]))]
+    if not (np.isfinite(z) and walls):
+        return z
+    return z if sum(walls) / len(walls) >= stress_floor(scene, stage) else 0.0
 
 
 def static_table(runs):
@@ -71,8 +82,7 @@ def static_table(runs):
                           if ss and "G_err" in ss and ss.get("G") and
                           np.isfinite(ss["G_err"]) else np.nan),
             "Z_step": z_step, "N_step": n_step,
-            "Z_rigid": (z_step if n_step >= stress_floor(r, si) else 0.0)
-                       if np.isfinite(z_step) and np.isfinite(n_step) else z_step,
+            "Z_rigid": z_rigid(r.scene, r.stage(si), ss) if ss else np.nan,
             "converged": bool(src.get("converged", True)) and
                          bool(ss.get("converged", True) if ss else True),
         })
