@@ -33,6 +33,14 @@ def bench(scene, ranks, steps, sets=(), launcher=None):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def median_run(results):
+    """The run of median speed among repeated runs of one point (the lower middle of an
+    even count): its rate and its split per step belong together, and a noisy host's
+    odd minute is left out."""
+    order = sorted(results, key=lambda r: r["particle_steps_per_s"])
+    return order[(len(order) - 1) // 2]
+
+
 def split_cells(res):
     us = res.get("us_per_step") or {}
     return [f"{us[k]:.0f}" if k in us else "–" for k in SPLIT]

@@ -42,7 +42,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import md_table, write  # noqa: E402
+from common import md_table, median_run, write  # noqa: E402
 from mpigran.kernels.neighbors import master_skin_for  # noqa: E402
 
 T_R = 10.0            # µs per allreduce stage on a cluster (assumed)
@@ -83,13 +83,12 @@ def efficiency(p, n, length, rho, hw, prm, gw=None):
 def fit(results, large, small):
     def pick(state, ranks):
         # several runs of one state and rank count (JSON files of repeated strong.py
-        # runs put together): the run of the median speed, a noisy host's odd minute
-        # left out
-        runs = sorted((r for r in results if r["state"] == state and r["ranks"] == ranks
-                       and r.get("tile", 1) == 1), key=lambda r: r["particle_steps_per_s"])
+        # runs put together): the run of the median speed
+        runs = [r for r in results if r["state"] == state and r["ranks"] == ranks
+                and r.get("tile", 1) == 1]
         if not runs:
             sys.exit(f"no {state} result on {ranks} rank(s) in the input")
-        return runs[(len(runs) - 1) // 2]
+        return median_run(runs)
     one, two, small2 = pick(large, 1), pick(large, 2), pick(small, 2)
     us2 = two["us_per_step"]
     total2 = 1e6 * two["seconds"] / two["steps"]

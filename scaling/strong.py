@@ -6,8 +6,14 @@ rank, the time per step split into compute, halo refresh, rebuilds (migration, g
 lists), global reductions (waiting included) and Python overhead (slowest rank).
 Efficiency = rate(P) / (P rate(1)). Writes a Markdown table and a PNG.
 
+``--repeat N`` runs every rank count N times, alternating (1, 2, 1, 2, ...: a slow
+stretch of a shared host then falls on both), and reports each point's median run (its
+rate and split), the efficiency of the medians and the range of the rounds' own
+efficiencies; the JSON keeps every run (``scaling/model.py`` takes each point's median).
+
     python scaling/strong.py --states c100 c316 --ranks 1 2 --out docs/strong.md \\
         --plot docs/figures/strong.png
+    python scaling/strong.py --states c316 --tile 10 --ranks 1 2 --steps 1000 --repeat 5
     # on a cluster (inside an allocation; jobs/slurm/scaling.sbatch):
     python scaling/strong.py --states c316 --tile 10 --ranks 1 8 32 128 \\
         --launcher "srun" --out strong.md
@@ -18,7 +24,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import ROOT, SPLIT, bench, md_table, split_cells, write  # noqa: E402
+from common import ROOT, SPLIT, bench, md_table, median_run, split_cells, write  # noqa: E402
 
 STEPS = {"c24": 20000, "c100": 3000, "c316": 500}
 
@@ -34,28 +40,44 @@ def main():
     ap.add_argument("--out")
     ap.add_argument("--plot")
     ap.add_argument("--json", help="write every bench result here (scaling/model.py fits them)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="runs per rank count, alternating; medians reported")
     a = ap.parse_args()
+    if a.repeat < 1:
+        sys.exit(f"--repeat {a.repeat}: give at least one run")
     rows, curves, raw = [], {}, []
     for st in a.states:
         scene = os.path.join(ROOT, "jobs", "bench", f"{st}_shear.toml")
         sets = [f"init.tile_x={a.tile}", f"output.energy_audit={a.audit == 'on'}".lower()]
         steps = a.steps or max(STEPS[st] // a.tile, 50)
-        base = None
+        label = f"{st} x{a.tile}" if a.tile > 1 else st
+        runs = {p: [] for p in a.ranks}
+        for k in range(a.repeat):
+            for p in a.ranks:
+                res = bench(scene, p, steps, sets, a.launcher)
+                runs[p].append(res)
+                raw.append({"state": st, "tile": a.tile, "round": k, **res})
+                print(f"{label} round {k + 1}/{a.repeat}: {p} ranks "
+                      f"{res['particle_steps_per_s'] / 1e6:.2f} M/s", flush=True)
+        base = median_run(runs[a.ranks[0]])["particle_steps_per_s"] / a.ranks[0]
         for p in a.ranks:
-            res = bench(scene, p, steps, sets, a.launcher)
+            res = median_run(runs[p])
             rate = res["particle_steps_per_s"]
-            if base is None:
-                base = rate / a.ranks[0]
             eff = rate / (p * base)
-            label = f"{st} x{a.tile}" if a.tile > 1 else st
+            rounds = [r["particle_steps_per_s"] * a.ranks[0]
+                      / (p * f["particle_steps_per_s"])
+                      for r, f in zip(runs[p], runs[a.ranks[0]])]
+            spread = (f"{min(rounds):.2f}–{max(rounds):.2f}"
+                      if a.repeat > 1 and p != a.ranks[0] else "")
             rows.append([label, res["grains"], p, f"{rate / 1e6:.2f}", f"{eff:.2f}"]
-                        + split_cells(res))
+                        + ([spread] if a.repeat > 1 else []) + split_cells(res))
             curves.setdefault(label, []).append((p, rate, eff))
-            raw.append({"state": st, "tile": a.tile, **res})
-            print(rows[-1], flush=True)
+    each = ["rounds' efficiency"] if a.repeat > 1 else []
+    what = (f"the median of {a.repeat} alternating runs" if a.repeat > 1 else "one run")
     text = (f"Strong scaling, free-grain steps per second (M/s), energy audit {a.audit}; "
-            "efficiency against the first rank count; µs per step on the slowest rank\n\n"
-            + md_table(["state", "grains", "ranks", "M/s", "efficiency"]
+            f"{what} per point; efficiency against the first rank count; µs per step "
+            "on the slowest rank\n\n"
+            + md_table(["state", "grains", "ranks", "M/s", "efficiency"] + each
                        + [f"{k} µs" for k in SPLIT], rows))
     write(text, a.out)
     if a.json:
