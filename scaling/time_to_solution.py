@@ -26,6 +26,7 @@ import tomllib
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import md_table, write  # noqa: E402
 import model  # noqa: E402
+from mpigran.analysis.loading import stage_result  # noqa: E402
 from mpigran.analysis.tables import z_rigid  # noqa: E402
 
 # the paper's grains (SPEC §7): radius mean 0.5, Gaussian sigma 0.25 cut to [0.1, 0.9]
@@ -53,12 +54,10 @@ def z_step(d):
     frictionless at 0.85: Z 3.2 at N 2e-13); read by its raw Z it would pass for a point
     at the jump, and the slow jammed points beside it would be left out. Without a step
     strain, Z at the end of relax."""
-    hits = [(int(k.partition("_")[0]), v) for k, v in d["results"].items()
-            if k.partition("_")[2] == "step_strain" and k.partition("_")[0].isdigit()]
-    if not hits:
+    index, step = stage_result(d["results"], "step_strain")
+    if step is None:
         return (d["results"].get("1_relax") or {}).get("Z", float("nan"))
     scene = tomllib.loads(d["scene"])
-    index, step = hits[-1]
     stages = scene.get("stages", [])
     return z_rigid(scene, stages[index] if index < len(stages) else {}, step)
 

@@ -203,6 +203,6 @@ def test_time_to_solution_reads_the_jump_as_the_report_does(tmp_path):
     finally:
         sys.path.remove(str(scaling))
     rows = {r["nu"]: r["Z_rigid"] for r in static_table(load_runs([tmp_path]))}
-    read = {json.loads(p.read_text())["results"]["2_step_strain"]["nu"]:
-            tts.z_step(json.loads(p.read_text())) for p in tmp_path.glob("*.json")}
+    points = [json.loads(p.read_text()) for p in tmp_path.glob("*.json")]
+    read = {d["results"]["2_step_strain"]["nu"]: tts.z_step(d) for d in points}
     assert read == rows == {0.85: 0.0, 0.86: 3.5, 0.87: 0.0, 0.88: 0.0}

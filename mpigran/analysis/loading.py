@@ -29,6 +29,16 @@ PAPER = {
 SHEAR = ("shear_cvbc", "shear_cfbc")
 
 
+def stage_result(results, stage_type, last=True):
+    """(stage index, attrs) of the last (or first) result of a stage type among a run's
+    results (keyed "<index>_<type>"), or (None, None)."""
+    hits = [(int(k.partition("_")[0]), v) for k, v in results.items()
+            if k.partition("_")[2] == stage_type and k.partition("_")[0].isdigit()]
+    if not hits:
+        return None, None
+    return hits[-1] if last else hits[0]
+
+
 @dataclass
 class RunInfo:
     """One run directory, classified by the stages it has results for."""
@@ -57,11 +67,7 @@ class RunInfo:
 
     def result(self, stage_type, last=True):
         """(index, attrs) of the last (or first) result of a stage type, or (None, None)."""
-        hits = [(int(k.partition("_")[0]), v) for k, v in self.results.items()
-                if k.partition("_")[2] == stage_type and k.partition("_")[0].isdigit()]
-        if not hits:
-            return None, None
-        return hits[-1] if last else hits[0]
+        return stage_result(self.results, stage_type, last)
 
     def stage(self, index):
         stages = self.scene.get("stages", [])
