@@ -12,9 +12,15 @@ state (`../shared/bench/bench.sh --data`). Rounds alternate alone / together.
     python scaling/corun.py --state c316 --tile 10 --rounds 3     # 10^6 grains, mpigran only
 
 Prints, per code, the speeds alone and together (median of the rounds, M particle-steps
-per second) and their ratio. Pinning uses ``taskset`` (util-linux) when it is on PATH.
+per second) and their ratio; and the ratio of the slower copy of each pair. The mean says
+what sharing the cache and memory costs; the slower copy says what a pair of ranks that
+waits for each other every step could at best keep when one core runs slower than the
+other for a whole run (within a run the slower core can change, which a coupled pair
+pays and this does not see). ``--json`` keeps every round. Pinning uses ``taskset``
+(util-linux) when it is on PATH.
 """
 import argparse
+import json
 import os
 import shutil
 import statistics
@@ -53,6 +59,7 @@ def main():
     ap.add_argument("--no-lammps", action="store_true")
     ap.add_argument("--tile", type=int, default=1,
                     help="the state tiled k times in x (mpigran only: LAMMPS is not run)")
+    ap.add_argument("--json", help="write every round's speeds here")
     a = ap.parse_args()
     steps = a.steps or STEPS[a.state]
     cmd = mpigran_cmd(a.state, 1, steps, a.mu, False)
@@ -65,20 +72,27 @@ def main():
         # OpenMPI binds a one-rank job to core 0 by default: both copies would share it
         env["OMPI_MCA_hwloc_base_binding_policy"] = "none"
         codes["LAMMPS"] = (cmd, parse_lammps, env)
-    res = {k: {"alone": [], "together": []} for k in codes}
+    res = {k: {"alone": [], "together": [], "slower": []} for k in codes}
     for r in range(a.rounds):
         for name, (cmd, parse, env) in codes.items():
             res[name]["alone"].append(parse(_run([_pinned(cmd, 0)], env)[0]))
-            both = _run([_pinned(cmd, 0), _pinned(cmd, 1)], env)
-            res[name]["together"].append(statistics.mean(parse(o) for o in both))
+            both = [parse(o) for o in _run([_pinned(cmd, 0), _pinned(cmd, 1)], env)]
+            res[name]["together"].append(statistics.mean(both))
+            res[name]["slower"].append(min(both))
     name = a.state + (f" x{a.tile}" if a.tile > 1 else "")
     print(f"{name}, {steps} steps, one rank, {a.rounds} rounds "
           "(median, M particle-steps/s):")
     for name, d in res.items():
         alone = statistics.median(d["alone"]) / 1e6
         both = statistics.median(d["together"]) / 1e6
+        slow = statistics.median(d["slower"]) / 1e6
         print(f"  {name}: alone {alone:.2f}, beside a second copy {both:.2f} "
-              f"(each), ratio {both / alone:.3f}")
+              f"(each), ratio {both / alone:.3f}; the slower copy {slow:.2f}, "
+              f"ratio {slow / alone:.3f}")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"state": a.state, "tile": a.tile, "steps": steps, "rounds": res}, f,
+                      indent=1)
 
 
 if __name__ == "__main__":
